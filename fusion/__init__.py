@@ -1,0 +1,1 @@
+"""Multi-modal layer: CCM recordings, mass, scores, pipeline, CLI."""

@@ -1,0 +1,141 @@
+"""The ``fillmass`` command line: one entry point, subcommands as typed dataclasses (tyro)."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Union
+
+import tyro
+
+from .ccm import STREAMS, Recording, RecordingError, list_recordings
+
+__all__ = ["Info", "Demo", "main", "describe_recording"]
+
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+
+
+def describe_recording(rec: Recording, *, check: bool = True) -> tuple[list[str], list[str]]:
+    """Lines describing one recording, and the problems found in it.
+
+    Parameters
+    ----------
+    rec : Recording
+    check : bool
+        Decode the first and last frame of every stream and the audio, to find broken files.
+
+    Returns
+    -------
+    lines : list[str]
+    problems : list[str]
+    """
+    lines: list[str] = []
+    problems: list[str] = list(f"missing {m}" for m in rec.missing)
+    for view in rec.views:
+        has_calib = view in rec.rig.views
+        pose = "no calibration"
+        if has_calib:
+            pose = "extrinsics" if rec.rig[view].has_extrinsics else "intrinsics only (no extrinsics)"
+        parts = []
+        for stream in STREAMS:
+            if stream not in rec.sources.get(view, {}):
+                continue
+            src = rec.sources[view][stream]
+            try:
+                n = len(src)
+                detail = f"{stream} {n} frames"
+                if check and n:
+                    first = src.read(0)
+                    src.read(n - 1)
+                    h, w = first.shape[:2]
+                    detail += f" {w}x{h}"
+                    if stream == "depth":
+                        import numpy as np
+
+                        valid = np.isfinite(first)
+                        if valid.any():
+                            detail += f" {np.nanmin(first):.2f}-{np.nanmax(first):.2f} m"
+            except RecordingError as e:
+                detail = f"{stream} BROKEN"
+                problems.append(f"{view} {stream}: {e.reason} ({e.path})")
+            parts.append(detail)
+        lines.append(f"  {view}: {pose}; " + (", ".join(parts) if parts else "no frames"))
+    if rec.audio_path is not None:
+        try:
+            a = rec.audio() if check else None
+            if a is not None:
+                lines.append(f"  audio: {a.duration:.2f} s, {a.channels} channels, {a.rate} Hz")
+            else:
+                lines.append(f"  audio: {rec.audio_path.name}")
+        except RecordingError as e:
+            lines.append("  audio: BROKEN")
+            problems.append(f"audio: {e.reason} ({e.path})")
+    if rec.annotation is not None:
+        a = rec.annotation
+        keys = ("container id", "filling type", "filling level", "container capacity")
+        lines.append("  annotation: " + ", ".join(f"{k} {a[k]}" for k in keys if k in a))
+    return lines, problems
+
+
+@dataclass(frozen=True)
+class Info:
+    """Describe the recordings of a CCM root: views, streams, frame counts, audio, problems."""
+
+    root: tyro.conf.Positional[Path]
+    """CCM root (a 2021 split folder with view1..view4/ and audio/, or a 2020 root)."""
+    check: bool = True
+    """Decode the first and last frame of each stream and the audio to find broken files."""
+
+    def run(self) -> int:
+        from tqdm import tqdm
+
+        try:
+            listing = list_recordings(self.root)
+        except RecordingError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"{listing.root}: CCM {listing.layout[3:]} layout, {len(listing)} recording(s)"
+              + (f", {len(listing.errors)} bad" if listing.errors else ""))
+        n_problems = 0
+        for rec in tqdm(listing.recordings, desc="recordings", unit="rec", file=sys.stderr,
+                        disable=len(listing) < 5):
+            lines, problems = describe_recording(rec, check=self.check)
+            print(f"recording {rec.id}")
+            print("\n".join(lines))
+            for p in problems:
+                print(f"  problem: {p}")
+            n_problems += bool(problems)
+        for e in listing.errors:
+            print(f"recording {e.recording}: BAD, skipped: {e.reason}" + (f" ({e.path})" if e.path else ""))
+        return 1 if (listing.errors or n_problems) and not listing.recordings else 0
+
+
+@dataclass(frozen=True)
+class Demo:
+    """Run the demo on the sample in assets/ (for now: describe it)."""
+
+    root: Path = ASSETS / "sample"
+    """Sample CCM root."""
+
+    def run(self) -> int:
+        if not self.root.is_dir():
+            print(f"error: demo sample not found at {self.root}", file=sys.stderr)
+            return 2
+        return Info(root=self.root).run()
+
+
+Command = Union[
+    Annotated[Info, tyro.conf.subcommand("info")],
+    Annotated[Demo, tyro.conf.subcommand("demo")],
+]
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of the ``fillmass`` console script."""
+    cmd = tyro.cli(Command, args=args, prog="fillmass", description="fillmass: container capacity, filling type, level and mass (CORSMAL).")
+    return cmd.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
