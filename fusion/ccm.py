@@ -27,7 +27,7 @@ import numpy as np
 
 from audio.io import Audio, AudioFileError, read_audio, write_audio
 from calib.calibfile import CalibrationFileError, read_ccm_calibration, write_ccm_calibration
-from calib.camera import Rig, View
+from calib.camera import Intrinsics, Rig, View
 
 __all__ = [
     "ANNOTATION_COLUMNS",
@@ -158,6 +158,27 @@ class FrameSource:
             else:
                 self._count = len(self._png_list())
         return self._count
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) of the frames, from the file headers (no decoding)."""
+        if self.is_video:
+            import cv2
+
+            cap = cv2.VideoCapture(str(self.path))
+            w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            cap.release()
+            if w <= 0 or h <= 0:
+                raise self._error("video cannot be opened")
+            return w, h
+        pngs = self._png_list()
+        if not pngs:
+            raise self._error("no frames")
+        with open(pngs[0][1], "rb") as f:
+            head = f.read(24)
+        if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
+            raise self._error("not a PNG file", pngs[0][1])
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
     @property
     def frame_numbers(self) -> list[int]:
@@ -428,6 +449,29 @@ def _read_view_calibration(rid: str, path: Path, name: str) -> View:
         raise RecordingError(rid, e.path, e.reason) from e
 
 
+_IMAGER_STREAMS = {"rgb": ("rgb",), "ir1": ("ir1", "depth"), "ir2": ("ir2",)}
+
+
+def _sized_to_frames(rid: str, view: View, streams: Mapping[str, FrameSource]) -> View:
+    """The view with each imager's image size taken from its frames.
+
+    CCM pickles store no image size; CCM frames are 1280x720, but a root may hold smaller
+    frames (with intrinsics calibrated for them), and projecting with the wrong size would
+    silently clip masks.
+    """
+    intr = dict(view.intrinsics)
+    changed = False
+    for imager, names in _IMAGER_STREAMS.items():
+        src = next((streams[n] for n in names if n in streams), None)
+        if src is None or imager not in intr:
+            continue
+        w, h = src.size
+        if (w, h) != (intr[imager].width, intr[imager].height):
+            intr[imager] = Intrinsics(K=intr[imager].K, width=w, height=h, dist=intr[imager].dist)
+            changed = True
+    return View(view.name, intr, view.extrinsics) if changed else view
+
+
 def _assemble(
     rid: str,
     layout: Literal["ccm2021", "ccm2020"],
@@ -439,6 +483,7 @@ def _assemble(
 ) -> Recording:
     if not views and not sources and audio_path is None:
         raise RecordingError(rid, None, "no calibration, frames or audio found")
+    views = {k: (_sized_to_frames(rid, v, sources[k]) if k in sources else v) for k, v in views.items()}
     for name, streams in sources.items():
         if name not in views:
             missing.append(f"{name}: calibration")
