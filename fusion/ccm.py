@@ -10,8 +10,11 @@ Two layouts are read (see ``../shared/reference/NOTES.md``):
   ``depth/<f>/c{1..4}/NNNN.png``, ``audio/<f>_audio.wav``, ``calib/<f>_c{1..4}_calib.pickle``.
 
 Inside fillmass a recording's views are named ``c1`` ... ``c4`` and its imagers ``rgb``, ``ir1``,
-``ir2``; streams are ``rgb``, ``ir1``, ``ir2`` (8-bit images) and ``depth`` (metres, in the ir1
-imager's frame, NaN where the sensor gave no depth).
+``ir2``; streams are ``rgb``, ``ir1``, ``ir2`` (8-bit images) and ``depth`` (metres, NaN where the
+sensor gave no depth). Depth is registered to the **rgb** imager (:data:`DEPTH_IMAGER`): that is
+what the real CCM files hold (back-projected with the rgb camera the real table is a horizontal
+plane; with ir1 it is tilted by ~20 degrees — see ``tests/fusion/test_ccm.py``), as librealsense's
+align-to-colour writes it.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from calib.camera import Intrinsics, Rig, View
 __all__ = [
     "ANNOTATION_COLUMNS",
     "STREAMS",
+    "DEPTH_IMAGER",
     "RecordingError",
     "FrameSource",
     "Recording",
@@ -45,6 +49,8 @@ __all__ = [
 ]
 
 Stream = Literal["rgb", "ir1", "ir2", "depth"]
+DEPTH_IMAGER = "rgb"
+"""The imager whose pixel grid and frame the depth stream is registered to."""
 STREAMS: tuple[str, ...] = ("rgb", "ir1", "ir2", "depth")
 
 ANNOTATION_COLUMNS: tuple[str, ...] = (
@@ -196,7 +202,8 @@ class FrameSource:
         Returns
         -------
         frame : (h, w, 3) uint8 RGB for ``rgb``; (h, w) uint8 for ``ir1``/``ir2``;
-            (h, w) float32 metres for ``depth`` (NaN = no depth).
+            (h, w) float32 metres for ``depth`` (NaN = no depth), on the grid of
+            :data:`DEPTH_IMAGER`.
         """
         n = len(self)
         if not -n <= index < n:
@@ -449,7 +456,7 @@ def _read_view_calibration(rid: str, path: Path, name: str) -> View:
         raise RecordingError(rid, e.path, e.reason) from e
 
 
-_IMAGER_STREAMS = {"rgb": ("rgb",), "ir1": ("ir1", "depth"), "ir2": ("ir2",)}
+_IMAGER_STREAMS = {"rgb": ("rgb", "depth"), "ir1": ("ir1",), "ir2": ("ir2",)}
 
 
 def _sized_to_frames(rid: str, view: View, streams: Mapping[str, FrameSource]) -> View:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 import tyro
 
 from .ccm import STREAMS, Recording, RecordingError, list_recordings
 
-__all__ = ["Info", "Demo", "main", "describe_recording"]
+__all__ = ["Info", "Synth", "Demo", "main", "describe_recording"]
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 
@@ -82,7 +82,7 @@ def describe_recording(rec: Recording, *, check: bool = True) -> tuple[list[str]
 class Info:
     """Describe the recordings of a CCM root: views, streams, frame counts, audio, problems."""
 
-    root: tyro.conf.Positional[Path]
+    root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="ROOT")]
     """CCM root (a 2021 split folder with view1..view4/ and audio/, or a 2020 root)."""
     check: bool = True
     """Decode the first and last frame of each stream and the audio to find broken files."""
@@ -125,8 +125,48 @@ class Demo:
         return Info(root=self.root).run()
 
 
+@dataclass(frozen=True)
+class Synth:
+    """Write synthetic CCM recordings with exact ground truth (CCM 2021 layout + annotation.csv + _gt/)."""
+
+    out: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="OUT")]
+    """Output folder (a CCM split root)."""
+    n: int = 8
+    """Number of recordings."""
+    seed: int = 0
+    """Seed of the set: the same seed writes the same recordings."""
+    n_frames: int = 10
+    """Frames per view."""
+    scale: float = 1.0
+    """Fraction of the 1280x720 resolution."""
+    calib: Path | None = None
+    """Folder of c1..c4 CCM calibration pickles for the base rig (default: a built-in CCM-like rig)."""
+    rig_jitter: float = 0.5
+    """Share of recordings whose rig is moved randomly around the base rig."""
+    containers: Literal["ccm", "random", "mixed"] = "mixed"
+    """CCM presets 1..9 in turn, random shapes of the same families, or half and half."""
+    video: Literal["mp4", "png"] = "mp4"
+    """RGB and IR as mp4 (as CCM) or lossless PNG folders."""
+    audio_duration: tuple[float, float] | None = None
+    """Range of clip durations in seconds (default: the synthesiser's own, ~5-20 s)."""
+
+    def run(self) -> int:
+        from .synth import SynthConfig, synthesize_recordings
+
+        if self.n < 1:
+            print("error: --n must be >= 1", file=sys.stderr)
+            return 2
+        config = SynthConfig(n=self.n, seed=self.seed, n_frames=self.n_frames, scale=self.scale,
+                             calib=self.calib, rig_jitter=self.rig_jitter, containers=self.containers,
+                             video=self.video, audio_duration=self.audio_duration)
+        rows = synthesize_recordings(self.out, config)
+        print(f"wrote {len(rows)} recording(s) to {self.out} (annotation.csv, ground truth in {self.out / '_gt'})")
+        return 0
+
+
 Command = Union[
     Annotated[Info, tyro.conf.subcommand("info")],
+    Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
 

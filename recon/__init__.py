@@ -1,1 +1,60 @@
-"""recon layer."""
+"""Geometry from views: containers, scenes, synthetic rendering, clouds, masks, primitive fits."""
+
+from .containers import (
+    CCM_CONTAINERS,
+    BoxContainer,
+    Container,
+    ContainerKind,
+    RoundContainer,
+    ccm_container,
+    frustum_volume,
+    polygon_area_factor,
+    random_container,
+)
+from .render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
+from .scene import (
+    D435_IMAGER_OFFSETS,
+    FILLING_SURFACES,
+    FillingType,
+    Scene,
+    SceneObject,
+    Surface,
+    pose_matrix,
+    random_rig,
+    random_scene,
+    rig_for_scene,
+    worn_view,
+)
+from .sensor import NoisePool, SensorConfig, depth_from_range, depth_noise_std
+
+__all__ = [
+    "CCM_CONTAINERS",
+    "D435_IMAGER_OFFSETS",
+    "FILLING_SURFACES",
+    "BoxContainer",
+    "Container",
+    "ContainerKind",
+    "FillingType",
+    "NoisePool",
+    "RenderedFrame",
+    "RoundContainer",
+    "Scene",
+    "SceneObject",
+    "SensorConfig",
+    "Surface",
+    "ViewRenderer",
+    "ccm_container",
+    "depth_from_range",
+    "depth_noise_std",
+    "frustum_volume",
+    "iter_recording",
+    "polygon_area_factor",
+    "pose_matrix",
+    "random_container",
+    "random_rig",
+    "random_scene",
+    "render_recording",
+    "render_view",
+    "rig_for_scene",
+    "worn_view",
+]

@@ -188,3 +188,29 @@ def test_2020_layout(shared_data, tmp_path):
     assert "c1: ir1" in rec.missing
     assert rec.audio().channels == 8
     assert open_recording(root, f"9/{f}").id == rec.id
+
+
+def _plane_fit(points):
+    """Least-squares plane z = a x + b y + c: (tilt from horizontal in degrees, mean height, residual std)."""
+    A = np.column_stack([points[:, 0], points[:, 1], np.ones(len(points))])
+    coef, *_ = np.linalg.lstsq(A, points[:, 2], rcond=None)
+    n = np.array([-coef[0], -coef[1], 1.0])
+    tilt = np.degrees(np.arccos(1.0 / np.linalg.norm(n)))
+    return tilt, points[:, 2].mean(), np.std(points[:, 2] - A @ coef)
+
+
+def test_real_depth_is_registered_to_the_rgb_imager(real_root):
+    """The table top in front of view c1 (rows 600-720, columns 560-860 of the real depth):
+    back-projected with the rgb camera it is a flat, near-horizontal plane a few cm above the
+    board's z = 0; with the ir1 camera it would lie 16 cm below the board and be less flat.
+    CCM depth is aligned to the rgb imager."""
+    rec = open_recording(real_root, 0)
+    for frame in (0, 1):
+        depth = rec.frame("c1", "depth", frame)
+        v, u = np.nonzero(np.isfinite(depth[600:720, 560:860]))
+        v, u = v + 600, u + 560
+        uv = np.column_stack([u, v]).astype(float)
+        fits = {im: _plane_fit(rec.rig["c1"].camera(im).back_project(uv, depth[v, u])) for im in ("rgb", "ir1")}
+        tilt, height, resid = fits["rgb"]
+        assert tilt < 3.5 and 0.0 < height < 0.08 and resid < 0.01, fits
+        assert fits["ir1"][1] < -0.1 and fits["ir1"][2] > 1.2 * resid, fits

@@ -1,0 +1,329 @@
+"""Synthetic CCM recordings with exact ground truth, written in the CCM 2021 layout.
+
+Each recording is drawn from its own random stream ``default_rng([seed, index])``, so recording
+``k`` of a set is the same whatever ``n`` is. The estimators read only what a real CCM root holds
+(frames, calibrations, audio, ``annotation.csv``); the ground truth that no estimator may read
+(masks, meshes, poses, scene parameters) goes to ``OUT/_gt/``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from audio.synthesis import ContainerAcoustics, ccm_filling_combinations, synthesize_clip
+from calib.calibfile import read_ccm_calibration
+from calib.camera import Intrinsics, Rig, View, look_at
+from recon.containers import CCM_CONTAINERS, BoxContainer, Container, RoundContainer, random_container
+from recon.render import render_recording
+from recon.scene import D435_IMAGER_OFFSETS, random_rig, random_scene
+
+from .ccm import write_annotations, write_recording
+from .mass import FILLING_DENSITIES, FILLING_TYPES, LEVEL_FRACTIONS, filling_mass
+
+__all__ = [
+    "SynthConfig",
+    "MATERIAL_DENSITIES",
+    "container_acoustics",
+    "container_material_density",
+    "ccm_like_rig",
+    "load_rig",
+    "synthesize_recordings",
+]
+
+MATERIAL_DENSITIES: dict[str, float] = {
+    "paper or plastic cup": 900.0,
+    "clear plastic": 1200.0,
+    "glass": 2500.0,
+    "cardboard": 700.0,
+}
+"""kg/m^3, for the container mass of the annotation (approximate, as such materials vary)."""
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What ``fillmass synth`` generates."""
+
+    n: int = 8
+    """Number of recordings."""
+    seed: int = 0
+    """Seed of the whole set; recording k uses the stream (seed, k)."""
+    n_frames: int = 10
+    """Frames per view."""
+    scale: float = 1.0
+    """Fraction of the calibrated resolution (1.0: 1280x720)."""
+    calib: Path | None = None
+    """Folder with c1..c4 CCM calibration pickles to use as the base rig; default: a built-in CCM-like rig."""
+    rig_jitter: float = 0.5
+    """Share of recordings whose rig is moved randomly (a few degrees, a few cm) around the base."""
+    containers: Literal["ccm", "random", "mixed"] = "mixed"
+    """CCM presets 1..9 in turn, random shapes of the same families, or half and half."""
+    video: Literal["mp4", "png"] = "mp4"
+    """RGB and IR as mp4 (as CCM) or lossless PNG folders."""
+    audio_duration: tuple[float, float] | None = None
+    """Range of clip durations (s); default: the synthesiser's own."""
+    first_id: int = 0
+    """Id of the first recording."""
+
+
+def container_material_density(container: Container) -> float:
+    """kg/m^3 of the container's walls, from its family and transparency."""
+    if isinstance(container, BoxContainer):
+        return MATERIAL_DENSITIES["cardboard"]
+    if container.kind == "cup":
+        return MATERIAL_DENSITIES["clear plastic" if container.transparent else "paper or plastic cup"]
+    return MATERIAL_DENSITIES["glass"]
+
+
+def container_acoustics(container: Container) -> ContainerAcoustics:
+    """The cavity of a container as the audio synthesiser sees it."""
+    if isinstance(container, BoxContainer):
+        w = container.width - 2 * container.wall
+        d = container.depth - 2 * container.wall
+        h = container.height - 2 * container.wall
+        r = float(np.sqrt(w * d / np.pi))
+        return ContainerAcoustics(height=h, radius_top=r, radius_bottom=r, kind="box",
+                                  capacity=container.capacity)
+    profile = container.cavity_profile()  # (k, 2): radius, height of the inner wall
+    z = profile[:, 1]
+    floor = container.cavity_floor
+    height = float(z.max() - floor)
+    r_top = float(profile[np.argmax(z), 0])
+    # The frustum with the cavity's height, rim radius and volume: its bottom radius solves
+    # V = pi h / 3 (rt^2 + rt rb + rb^2).
+    c = r_top**2 - 3 * container.capacity / (np.pi * height)
+    rb = (-r_top + np.sqrt(max(r_top**2 - 4 * c, 0.0))) / 2
+    return ContainerAcoustics(height=height, radius_top=r_top, radius_bottom=float(max(rb, 1e-3)),
+                              kind="cup" if container.kind == "cup" else "glass",
+                              capacity=container.capacity)
+
+
+# ---------------------------------------------------------------------------------------------
+# Rigs
+
+
+def ccm_like_rig() -> Rig:
+    """A built-in rig laid out as CCM's: two side views and a robot view of the table, and a
+    worn view without extrinsics; D435-like intrinsics at 1280x720.
+
+    Camera positions and focal lengths are round numbers near the real CCM set-up; use
+    :func:`load_rig` for a real calibration.
+    """
+    rgb = Intrinsics(K=np.array([[920.0, 0, 640.0], [0, 920.0, 360.0], [0, 0, 1]]), width=1280, height=720)
+    ir = Intrinsics(K=np.array([[640.0, 0, 640.0], [0, 640.0, 360.0], [0, 0, 1]]), width=1280, height=720)
+    intr = {"rgb": rgb, "ir1": ir, "ir2": ir}
+    views = {}
+    for name, eye, target in (
+        ("c1", (0.85, 1.35, 0.65), (0.0, 0.1, 0.15)),
+        ("c2", (-0.35, 1.35, 0.63), (0.0, 0.1, 0.15)),
+        ("c3", (0.30, -0.80, 0.27), (0.0, 0.1, 0.15)),
+    ):
+        R, t = look_at(np.array(eye), np.array(target))
+        ir1_to_world = np.eye(4)
+        ir1_to_world[:3, :3] = R.T
+        ir1_to_world[:3, 3] = eye
+        extr = {}
+        for imager in intr:
+            off = np.eye(4)
+            off[:3, 3] = D435_IMAGER_OFFSETS[imager]
+            w2c = np.linalg.inv(ir1_to_world @ off)
+            extr[imager] = (w2c[:3, :3], w2c[:3, 3])
+        views[name] = View(name=name, intrinsics=intr, extrinsics=extr)
+    views["c4"] = View(name="c4", intrinsics=intr, extrinsics=None)
+    return Rig(views)
+
+
+def load_rig(folder: str | Path) -> Rig:
+    """The rig of a folder of CCM calibration pickles named ``*c1*.pickle`` .. ``*c4*.pickle``."""
+    folder = Path(folder)
+    views = {}
+    for i in range(1, 5):
+        found = sorted(folder.glob(f"*c{i}_calib.pickle")) or sorted(folder.glob(f"*c{i}*.pickle"))
+        if found:
+            views[f"c{i}"] = read_ccm_calibration(found[0], name=f"c{i}")
+    if not any(v.has_extrinsics for v in views.values()):
+        raise FileNotFoundError(f"{folder}: no calibration pickle with extrinsics (expected *c1_calib.pickle ...)")
+    return Rig(views)
+
+
+# ---------------------------------------------------------------------------------------------
+# Generation
+
+
+@dataclass
+class _Drawn:
+    container: Container
+    container_id: int
+    filling_type: int
+    filling_level: int
+    scenario: int
+    jittered: bool = False
+    notes: dict = field(default_factory=dict)
+
+
+def _draw(rng: np.random.Generator, index: int, config: SynthConfig) -> _Drawn:
+    presets = sorted(CCM_CONTAINERS)
+    use_preset = config.containers == "ccm" or (config.containers == "mixed" and rng.random() < 0.5)
+    if use_preset:
+        cid = presets[index % len(presets)] if config.containers == "ccm" else int(rng.choice(presets))
+        container = CCM_CONTAINERS[cid]
+    else:
+        container = random_container(rng)
+        cid = 100 + config.first_id + index  # unique: a drawn shape is a container of its own
+    kind = "box" if isinstance(container, BoxContainer) else ("cup" if container.kind == "cup" else "glass")
+    combos = ccm_filling_combinations(kind)
+    ftype, flevel = combos[int(rng.integers(len(combos)))]
+    scenario = int(rng.integers(3))
+    return _Drawn(container, cid, int(ftype), int(flevel), scenario)
+
+
+def _annotation_row(rid: int, d: _Drawn, scene) -> dict:
+    c = d.container
+    cap = c.capacity
+    if isinstance(c, BoxContainer):
+        wt = wb = c.width
+        depth = c.depth * 1000
+    else:
+        wt, wb, depth = c.width_top, c.width_bottom, -1
+    mass_c = c.material_volume * container_material_density(c)
+    mass_f = filling_mass(cap, d.filling_level, d.filling_type)
+    return {
+        "id": rid,
+        "container id": d.container_id,
+        "scenario": d.scenario,
+        "background": -1,
+        "illumination": -1,
+        "width at the top": round(wt * 1000, 3),
+        "width at the bottom": round(wb * 1000, 3),
+        "height": round(c.height * 1000, 3),
+        "depth": round(depth, 3) if depth != -1 else -1,
+        "container capacity": round(cap * 1e6, 3),
+        "container mass": round(mass_c * 1000, 3),
+        "filling type": d.filling_type,
+        "filling level": d.filling_level,
+        "filling density": round(1e-3 * FILLING_DENSITIES[FILLING_TYPES[d.filling_type]], 3),
+        "filling mass": round(mass_f * 1000, 3),
+        "object mass": round((mass_c + mass_f) * 1000, 3),
+        "handover starting frame": -1,
+        "handover start timestamp": -1,
+        "handover hand": -1,
+    }
+
+
+def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) -> None:
+    import cv2
+
+    out = gt / rid
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    for view, seq in frames.items():
+        for fr in seq:
+            for imager in ("rgb", "ir1"):
+                for amodal in (False, True):
+                    m = fr.mask(imager, amodal=amodal)
+                    tag = "amodal" if amodal else "visible"
+                    cv2.imwrite(str(out / "masks" / f"{view}_{imager}_{tag}_{fr.frame:04d}.png"),
+                                m.astype(np.uint8) * 255)
+    d.container.solid_mesh().export(out / "container_solid.ply")
+    d.container.cavity_mesh().export(out / "container_cavity.ply")
+    fill = d.container.filling_mesh(scene.filling_fraction)
+    if fill is not None:
+        fill.export(out / "filling.ply")
+    np.save(out / "container_poses.npy", np.asarray(scene.poses))
+    info = {
+        "container": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(d.container).items()},
+        "container class": type(d.container).__name__,
+        "container id": d.container_id,
+        "capacity_m3": d.container.capacity,
+        "filling_type": FILLING_TYPES[d.filling_type],
+        "filling_fraction": scene.filling_fraction,
+        "filling_height_m": scene.filling_height,
+        "scenario": d.scenario,
+        "held": bool(scene.held),
+        "rig_jittered": d.jittered,
+        "head_pose_ir1_to_world": np.asarray(scene.head_pose).tolist(),
+    }
+    (out / "scene.json").write_text(json.dumps(info, indent=1))
+
+
+def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), *, progress: bool = True) -> list[dict]:
+    """Write ``config.n`` synthetic recordings to ``out`` (CCM 2021 layout).
+
+    Writes ``out/view{1..4}/...``, ``out/audio/...``, ``out/annotation.csv`` (official columns,
+    exact ground truth) and ``out/_gt/<id>/`` (masks, meshes, poses, scene parameters), plus
+    ``out/_gt/manifest.json`` with the configuration.
+
+    Returns
+    -------
+    rows : list of dict
+        The annotation rows.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = ccm_like_rig() if config.calib is None else load_rig(config.calib)
+    rows = []
+    timings = []
+    bar = tqdm(range(config.n), desc="synth", unit="rec", disable=not progress, file=sys.stderr)
+    for k in bar:
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([config.seed, k])
+        d = _draw(rng, k, config)
+        scene = random_scene(
+            rng,
+            container=d.container,
+            filling_type=FILLING_TYPES[d.filling_type],  # type: ignore[arg-type]
+            filling_fraction=LEVEL_FRACTIONS[d.filling_level],
+            n_frames=config.n_frames,
+            held=d.scenario != 0,
+        )
+        rig = base
+        if rng.random() < config.rig_jitter:
+            rig, d.jittered = random_rig(rng, base), True
+        frames = render_recording(scene, rig, rng=rng, scale=config.scale)
+        # The rig that estimators see: the calibrated views, and c4 without extrinsics as in CCM.
+        written_rig = Rig({v.name: (v if v.has_extrinsics else View(v.name, v.intrinsics)) for v in rig})
+        if config.scale != 1.0:
+            written_rig = Rig({
+                v.name: View(v.name, {k2: i.scaled(config.scale) for k2, i in v.intrinsics.items()}, v.extrinsics)
+                for v in written_rig
+            })
+        duration = None
+        if config.audio_duration is not None:
+            duration = float(rng.uniform(*config.audio_duration))
+        audio = synthesize_clip(
+            filling_type=d.filling_type,
+            filling_level=d.filling_level,
+            container=container_acoustics(d.container),
+            rng=rng,
+            scenario=d.scenario,
+            duration=duration,
+        )
+        rid_int = config.first_id + k
+        stream_frames = {
+            view: {
+                "rgb": [f.rgb for f in seq],
+                "ir1": [f.ir1 for f in seq],
+                "ir2": [f.ir2 for f in seq],
+                "depth": [f.depth for f in seq],
+            }
+            for view, seq in frames.items()
+        }
+        rid = write_recording(out, rid_int, rig=written_rig, frames=stream_frames, audio=audio, video=config.video)
+        _write_ground_truth(out / "_gt", rid, d, scene, frames, written_rig)
+        rows.append(_annotation_row(rid_int, d, scene))
+        write_annotations(out / "annotation.csv", rows)
+        timings.append(time.perf_counter() - t0)
+        bar.set_postfix(s_per_rec=f"{np.mean(timings):.1f}")
+    manifest = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "seconds_per_recording": timings,
+    }
+    (out / "_gt" / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return rows

@@ -1,0 +1,1009 @@
+"""Ray-cast rendering of synthetic scenes as a RealSense D435 rig records them (CPU, Open3D).
+
+Per view: RGB from the rgb imager, IR from ir1 and ir2 (ambient light plus the projector's dot
+pattern, which lands on the same world points in both), depth in the ir1 frame pixel-aligned
+with ir1 (see :mod:`recon.sensor`), and exact container masks per imager: the visible one
+(first surface along the pixel's ray is the container or its filling) and the amodal one (the
+ray meets the container at all).
+
+Speed: the static part (room, table, person) is cast and shaded once per imager; each frame
+re-casts only the pixels that the moving parts (container, filling, hand, arm) may cover,
+against a small scene of those parts, and composites them over the static layer. Those pixels
+are the projected hulls of the parts' bounding boxes on a view's first frame, then the previous
+frame's silhouettes grown by the largest image motion of a box corner.
+
+Transparency: a ray meeting glass gets its Fresnel reflection and tint (front and back walls at
+the front's incidence) and goes on without the glass; water likewise, then only opaque parts
+remain. Refraction is ignored. Depth passes through both, except at grazing incidence and on the
+rim's flat top, where the D435 does see glass (``SensorConfig.rim_cos``).
+
+Shading: Lambert plus ambient under one directional light, no shadows; transparent surfaces add
+a Blinn highlight. The projector's dots are not shadowed. Pixel centres are sampled once (no
+anti-aliasing), so masks are exact pixel-centre coverage of the meshes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+
+from calib.camera import Camera, Rig, View
+
+from .scene import D435_PROJECTOR_OFFSET, Scene, SceneObject, rig_for_scene
+from .sensor import NoisePool, SensorConfig, depth_from_range, projector_dots
+
+__all__ = [
+    "RenderedFrame",
+    "ViewRenderer",
+    "render_view",
+    "render_recording",
+    "iter_recording",
+]
+
+_ROLES = {"static": 0, "container": 1, "filling": 2, "hand": 3, "arm": 3}
+_NEAR = 0.02  # m: parts closer than this to a camera are not rendered
+
+
+@dataclass(frozen=True, eq=False)
+class RenderedFrame:
+    """One frame of one view.
+
+    Attributes
+    ----------
+    view : str
+    frame : int
+    rgb : (h, w, 3) uint8
+    ir1, ir2 : (h, w) uint8
+    depth : (h, w) uint16
+        Millimetres (``SensorConfig.depth_unit``) in the ir1 frame, pixel-aligned with ir1;
+        0 = invalid.
+    mask_rgb, mask_ir1, mask_ir2 : (h, w) bool
+        Visible container (and its filling): the first surface along the pixel's ray.
+    amodal_rgb, amodal_ir1, amodal_ir2 : (h, w) bool
+        Full container silhouette, ignoring occluders.
+    """
+
+    view: str
+    frame: int
+    rgb: np.ndarray
+    ir1: np.ndarray
+    ir2: np.ndarray
+    depth: np.ndarray
+    mask_rgb: np.ndarray
+    mask_ir1: np.ndarray
+    mask_ir2: np.ndarray
+    amodal_rgb: np.ndarray
+    amodal_ir1: np.ndarray
+    amodal_ir2: np.ndarray
+
+    def mask(self, imager: Literal["rgb", "ir1", "ir2"], *, amodal: bool = False) -> np.ndarray:
+        """The visible (or amodal) container mask of one imager."""
+        if imager not in ("rgb", "ir1", "ir2"):
+            raise KeyError(f"no imager {imager!r} (have rgb, ir1, ir2)")
+        return getattr(self, f"{'amodal' if amodal else 'mask'}_{imager}")
+
+
+# -- geometry ------------------------------------------------------------------------------------
+
+
+class _Hits:
+    __slots__ = ("t", "obj", "prim", "uv", "normal")
+
+    def __init__(self, t, obj, prim, uv, normal):
+        self.t, self.obj, self.prim, self.uv, self.normal = t, obj, prim, uv, normal
+
+
+class _Geometry:
+    """A ray-casting scene of some objects (world-frame vertices)."""
+
+    def __init__(self, objects: Sequence[SceneObject], vertices: Sequence[np.ndarray],
+                 to_world: Sequence[np.ndarray] | None = None):
+        self.objects = list(objects)
+        # Object-to-world transform of each object (identity for the static, world-frame ones):
+        # textures and smooth normals live in the object's frame.
+        self.to_world = [np.eye(4)] * len(self.objects) if to_world is None else list(to_world)
+        self.from_world = [np.linalg.inv(T) for T in self.to_world]
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.gid_to_obj = {}
+        self.faces = []
+        self.vertex_normals = []
+        for i, (obj, v) in enumerate(zip(objects, vertices)):
+            f = np.ascontiguousarray(obj.mesh.faces, dtype=np.uint32)
+            gid = self.scene.add_triangles(
+                o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)), o3d.core.Tensor(f)
+            )
+            self.gid_to_obj[int(gid)] = i
+            self.faces.append(obj.mesh.faces)
+            self.vertex_normals.append(None)
+        self.global_index = np.array(list(range(len(self.objects))) + [-1], np.intp)
+        lut = np.full(max(self.gid_to_obj, default=0) + 2, -1, np.intp)  # intp: fast gathers
+        for g, i in self.gid_to_obj.items():
+            lut[g] = i
+        self._lut = lut
+        if self.objects:  # Open3D builds the BVH on the first query: now, before any thread
+            self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
+
+    def smooth_normals(self, i: int) -> np.ndarray:
+        if self.vertex_normals[i] is None:
+            vn = np.asarray(self.objects[i].mesh.vertex_normals) @ self.to_world[i][:3, :3].T
+            self.vertex_normals[i] = vn.astype(np.float32)
+        return self.vertex_normals[i]
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> _Hits:
+        if len(dirs) == 0 or not self.objects:
+            n = len(dirs)
+            return _Hits(np.full(n, np.inf), np.full(n, -1, np.int32), np.zeros(n, np.int64),
+                         np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32))
+        rays = np.empty((len(dirs), 6), np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = dirs
+        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t = r["t_hit"].numpy()
+        gid = r["geometry_ids"].numpy()
+        # Misses carry INVALID_ID (2^32 - 1): clamp them onto the table's last entry (-1).
+        obj = self._lut[np.minimum(gid, np.uint32(len(self._lut) - 1))]
+        return _Hits(t, obj, r["primitive_ids"].numpy(), r["primitive_uvs"].numpy(),
+                     r["primitive_normals"].numpy())
+
+
+def _attached_corners(scene: Scene) -> dict[int, np.ndarray]:
+    """Oriented bounding-box corners (8, 3) of each attached object, container frame (cached)."""
+    cached = getattr(scene, "_fm_corners", None)
+    if cached is None:
+        cached = {i: _obb_corners(o) for i, o in enumerate(scene.attached_objects)}
+        object.__setattr__(scene, "_fm_corners", cached)
+    return cached
+
+
+def _obb_corners(obj: SceneObject) -> np.ndarray:
+    try:
+        return np.asarray(obj.mesh.bounding_box_oriented.vertices)
+    except Exception:  # degenerate hull: fall back to the axis-aligned box
+        lo, hi = obj.mesh.bounds
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+# Box corners are numbered 4 x + 2 y + z (trimesh's box and the fallback above): an edge joins
+# two corners one bit apart.
+_BOX_EDGES = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6),
+              (5, 7), (6, 7)]
+
+
+def _projected_points(cam: Camera, corners: np.ndarray) -> np.ndarray | None:
+    """Pixel coordinates (k, 2) of a box's corners, the box clipped to ``z >= _NEAR`` first
+    (so that parts behind the camera do not blow its projection up); None if all behind.
+
+    Unclipped boxes give their 8 corners in order; clipped ones any other number of points, or 8
+    in no particular order: see :func:`_in_front`.
+    """
+    pc = cam.to_camera(corners)
+    pts = [p for p in pc if p[2] >= _NEAR]
+    for a, b in _BOX_EDGES:
+        za, zb = pc[a, 2], pc[b, 2]
+        if (za - _NEAR) * (zb - _NEAR) < 0:
+            s = (_NEAR - za) / (zb - za)
+            pts.append(pc[a] + s * (pc[b] - pc[a]))
+    if not pts:
+        return None
+    pts = np.array(pts)
+    return cam.intrinsics.normalised_to_pixels(pts[:, :2] / pts[:, 2:3])
+
+
+def _in_front(cam: Camera, corners: np.ndarray) -> bool:
+    return bool(np.all(cam.to_camera(corners)[:, 2] >= _NEAR))
+
+
+def _fill_hull(mask: np.ndarray, uv: np.ndarray, pad: float) -> None:
+    """Set the pixels of ``mask`` (h, w) uint8 inside the convex hull of ``uv`` grown by ``pad``."""
+    import cv2
+
+    h, w = mask.shape
+    off = np.array([[-pad, -pad], [pad, -pad], [pad, pad], [-pad, pad]])
+    pts = (uv[:, None, :] + off[None]).reshape(-1, 2)
+    # Far outside the image the hull is clipped by OpenCV; keep coordinates in int range.
+    pts = np.clip(pts, -4 * (w + h), 4 * (w + h))
+    hull = cv2.convexHull(np.round(pts * 16).astype(np.int32))
+    cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+
+
+_CAM_DIRS: dict = {}
+
+
+def _camera_dirs(intr) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit pixel-centre directions in the camera frame, (x, y, z) each (h * w,) float32 (cached:
+    the calibrations repeat from recording to recording)."""
+    key = (intr.K.tobytes(), intr.width, intr.height)
+    hit = _CAM_DIRS.get(key)
+    if hit is not None:
+        return hit
+    K = intr.K
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width].astype(np.float32)
+    y = (v - np.float32(K[1, 2])) / np.float32(K[1, 1])
+    x = (u - np.float32(K[0, 2]) - np.float32(K[0, 1]) * y) / np.float32(K[0, 0])
+    inv = 1.0 / np.sqrt(x * x + y * y + 1.0)
+    out = ((x * inv).ravel(), (y * inv).ravel(), inv.ravel())
+    for a in out:
+        a.setflags(write=False)
+    if len(_CAM_DIRS) > 32:
+        _CAM_DIRS.clear()
+    _CAM_DIRS[key] = out
+    return out
+
+
+def _pixel_dirs(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions through every pixel centre (row-major), float32.
+
+    Returns
+    -------
+    dirs : (h * w, 3) float32
+        World directions.
+    dz : (h * w,) float32
+        Their z component in the camera frame (depth = distance * dz).
+    """
+    if cam.intrinsics.has_distortion:
+        _, d = cam.pixel_rays()
+        return d.astype(np.float32), (d @ cam.R[2]).astype(np.float32)
+    x, y, z = _camera_dirs(cam.intrinsics)
+    R = cam.R.astype(np.float32)
+    d = np.empty((x.size, 3), np.float32)
+    for k in range(3):  # world = R^T cam, component-wise (BLAS on (n, 3) is slower here)
+        d[:, k] = R[0, k] * x + R[1, k] * y + R[2, k] * z
+    return d, z
+
+
+def _project_fast(cam: Camera, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates ``u, v`` and depth ``z`` of world points ``(n, 3)`` (float32)."""
+    if cam.intrinsics.has_distortion:
+        uv, z = cam.project(p)
+        return uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32), z.astype(np.float32)
+    R = cam.R.astype(np.float32)
+    t = cam.t.astype(np.float32)
+    c = [R[k, 0] * p[:, 0] + R[k, 1] * p[:, 1] + R[k, 2] * p[:, 2] + t[k] for k in range(3)]
+    K = cam.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = c[0] / c[2], c[1] / c[2]
+    u = np.float32(K[0, 0]) * x + np.float32(K[0, 1]) * y + np.float32(K[0, 2])
+    v = np.float32(K[1, 1]) * y + np.float32(K[1, 2])
+    return u, v, c[2]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (n, 3) arrays, or of (n, 3) with (3,)."""
+    if b.ndim == 1:
+        return a[:, 0] * b[0] + a[:, 1] * b[1] + a[:, 2] * b[2]
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _apply(T: np.ndarray, p: np.ndarray, *, rotate_only: bool = False) -> np.ndarray:
+    """Apply a (4, 4) transform to points (n, 3) component-wise, keeping p's dtype."""
+    R = T[:3, :3].astype(p.dtype)
+    out = np.empty_like(p)
+    for k in range(3):
+        out[:, k] = R[k, 0] * p[:, 0] + R[k, 1] * p[:, 1] + R[k, 2] * p[:, 2]
+        if not rotate_only:
+            out[:, k] += p.dtype.type(T[k, 3])
+    return out
+
+
+class _Frame:
+    """The moving parts at one frame: world-frame geometry, shared by all views."""
+
+    def __init__(self, scene: Scene, frame: int, corners: dict[int, np.ndarray]):
+        self.pose = scene.poses[frame]
+        self.inv = np.linalg.inv(self.pose)
+        objs = list(scene.attached_objects)
+        # An arm follows the container's translation only (its shoulder does not spin with the
+        # container's yaw): frame 0's pose, shifted.
+        arm = scene.poses[0].copy()
+        arm[:3, 3] += self.pose[:3, 3] - scene.poses[0][:3, 3]
+        tw = [arm if o.role == "arm" else self.pose for o in objs]
+        verts = [np.asarray(o.mesh.vertices) @ T[:3, :3].T + T[:3, 3] for o, T in zip(objs, tw)]
+
+        def subset(keep):
+            ii = [i for i, o in enumerate(objs) if keep(o)]
+            g = _Geometry([objs[i] for i in ii], [verts[i] for i in ii], [tw[i] for i in ii])
+            g.global_index = np.array(ii + [-1], np.intp)  # local object -> attached index
+            return g
+
+        # Stages of a ray through transparent parts: everything; without the glass; opaque only.
+        self.geometry = subset(lambda o: True)
+        self.stages = [self.geometry]
+        if any(o.surface.kind == "glass" for o in objs):
+            self.stages.append(subset(lambda o: o.surface.kind != "glass"))
+        else:
+            self.stages.append(self.geometry)
+        if any(o.surface.kind == "water" for o in objs):
+            self.stages.append(subset(lambda o: o.surface.kind == "opaque"))
+        else:
+            self.stages.append(self.stages[1])
+        ci = [i for i, o in enumerate(objs) if o.role == "container"]
+        self.container = _Geometry([objs[i] for i in ci], [verts[i] for i in ci], [tw[i] for i in ci])
+        self.container_index = ci
+        self.filling_index = [i for i, o in enumerate(objs) if o.role == "filling"]
+        self.index = frame
+        self.corners = {i: c @ tw[i][:3, :3].T + tw[i][:3, 3] for i, c in corners.items()}
+        self.rim_height = scene.container.height
+
+
+# -- shading ----------------------------------------------------------------------------------
+
+
+def _hash01(cells: np.ndarray) -> np.ndarray:
+    """Deterministic pseudo-random value in [0, 1) per integer cell ``(n, 3)``."""
+    c = cells.astype(np.int64)
+    h = (c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791)
+    h = (h ^ (h >> 13)) * 1274126177
+    return ((h ^ (h >> 16)) & 0xFFFF).astype(np.float32) / 65536.0
+
+
+def _pattern(surface, q: np.ndarray) -> np.ndarray | None:
+    """Weight in [0, 1] of the second texture colour at texture points ``q`` (n, 3), m."""
+    s = surface.texture_scale
+    if surface.texture == "plain" or not surface.texture_colors:
+        return None
+    if surface.texture == "grain":
+        return _hash01(np.floor(q / s))
+    if surface.texture == "stripes":
+        a = np.sin(2 * np.pi * q[:, 0] / s) > 0.55
+        b = np.sin(2 * np.pi * (q[:, 2] + q[:, 1]) / s) > 0.55
+        return (0.6 * a + 0.6 * b).clip(0, 1).astype(np.float32)
+    # blobs: a few incommensurate sinusoids thresholded into patches
+    f = (np.sin(2 * np.pi * q[:, 0] / s + 1.7 * np.sin(2 * np.pi * q[:, 1] / (1.9 * s)))
+         + np.sin(2 * np.pi * q[:, 1] / (1.3 * s) + 1.3 * np.sin(2 * np.pi * q[:, 2] / (1.7 * s)))
+         + np.sin(2 * np.pi * q[:, 2] / (0.9 * s) + 1.1 * np.sin(2 * np.pi * q[:, 0] / (2.3 * s))))
+    return np.clip((f - 0.3) * 2.0, 0, 1).astype(np.float32)
+
+
+_LUM = np.array([0.3, 0.55, 0.15], np.float32)
+
+
+def _albedo(surface, q: np.ndarray, kind: Literal["rgb", "ir"]) -> np.ndarray:
+    base = np.asarray(surface.color, np.float32)
+    w = _pattern(surface, q)
+    if w is None:
+        if kind == "rgb":
+            return np.broadcast_to(base, (len(q), 3)).copy()
+        return np.full(len(q), surface.ir_albedo, np.float32)
+    cols = [np.asarray(c, np.float32) for c in surface.texture_colors]
+    w2 = _pattern(surface, q * np.float32(1.7) + np.float32(0.13)) if len(cols) > 1 else None
+    if kind == "rgb":
+        out = base[None, :] + (cols[0] - base)[None, :] * w[:, None]
+        if w2 is not None:  # second patch colour on a second, finer pattern
+            w2 = np.float32(0.7) * w2
+            out += (cols[1][None, :] - out) * w2[:, None]
+        return out
+    # Prints and weaves show in IR with the contrast of their visible luminance, halved (dyes
+    # differ less at 850 nm): the same mix as above, on luminances.
+    lb = float(base @ _LUM)
+    lum = lb + (float(cols[0] @ _LUM) - lb) * w
+    if w2 is not None:
+        lum += (float(cols[1] @ _LUM) - lum) * (np.float32(0.7) * w2)
+    ratio = np.float32(0.5) + np.float32(0.5 / max(lb, 1e-3)) * lum
+    return (np.float32(surface.ir_albedo) * ratio).astype(np.float32)
+
+
+class _Shader:
+    def __init__(self, scene: Scene, sensor: SensorConfig, projector_w2p: np.ndarray):
+        self.light = scene.light_direction.astype(np.float64)
+        self.ambient = scene.ambient
+        self.sensor = sensor
+        self.w2p = projector_w2p
+
+    def shade(self, kind, surfaces, obj, p, q, n, d) -> np.ndarray:
+        """Radiance of opaque hits: (m, 3) linear rgb or (m,) IR in [0, ~1]."""
+        m = len(p)
+        if m == 0:
+            return np.zeros((m, 3) if kind == "rgb" else m, np.float32)
+        p = p.astype(np.float32, copy=False)
+        q = q.astype(np.float32, copy=False)
+        n = n.astype(np.float32, copy=False)
+        # Light falls on the side facing the camera (a closed mesh's back faces are never seen).
+        lam = np.clip(_dot(n, self.light.astype(np.float32)), 0.0, None)
+        # Plain surfaces take their colour from a table lookup; textured ones are evaluated on
+        # their own pixels only.
+        if kind == "rgb":
+            table = np.array([sf.color for sf in surfaces] + [(0, 0, 0)], np.float32)
+        else:
+            table = np.array([sf.ir_albedo for sf in surfaces] + [0], np.float32)
+        alb = table[obj]
+        textured = [i for i, sf in enumerate(surfaces) if sf.texture != "plain" and sf.texture_colors]
+        if textured:
+            present = np.bincount(obj, minlength=len(surfaces))
+            for i in textured:
+                if present[i] == 0:
+                    continue
+                ii = np.flatnonzero(obj == i) if present[i] < m else slice(None)
+                alb[ii] = _albedo(surfaces[i], q[ii], kind)
+        if kind == "rgb":
+            out = alb * (np.float32(self.ambient) + np.float32(1 - self.ambient) * lam)[:, None]
+        else:
+            out = alb
+        if kind == "rgb":
+            return out
+        cfg = self.sensor
+        pp = _apply(self.w2p, p)
+        z = pp[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dots = projector_dots(pp[:, 0] / z, pp[:, 1] / z)
+            r2 = _dot(pp, pp)
+            n_p = _apply(self.w2p, n, rotate_only=True)
+            cos_p = np.clip(-_dot(n_p, pp) / np.sqrt(r2), 0.0, None)
+            irr = np.float32(cfg.projector_power) * dots * cos_p / np.maximum(r2, np.float32(1e-4))
+        irr[~(z > 0)] = 0
+        return out * (np.float32(cfg.ir_ambient) * (np.float32(0.55) + np.float32(0.45) * lam) + irr)
+
+
+_GAMMA_STEPS = 4096
+_GAMMA_LUT = np.rint((np.arange(_GAMMA_STEPS + 1) / _GAMMA_STEPS) ** (1 / 2.2) * 255).astype(np.int16)
+
+
+def _encode_rgb(c: np.ndarray, exposure: float) -> np.ndarray:
+    """Linear rgb (m, 3) to 8-bit sRGB-like (gamma 2.2) as int16 (a 4096-step table)."""
+    i = np.clip(c * np.float32(exposure * _GAMMA_STEPS) + np.float32(0.5), 0, _GAMMA_STEPS)
+    return _GAMMA_LUT[i.astype(np.int32)]
+
+
+def _encode_ir(c: np.ndarray, gain: float) -> np.ndarray:
+    return np.rint(np.clip(c * gain, 0.0, 1.0) * 255).astype(np.int16)
+
+
+# -- per imager ---------------------------------------------------------------------------------
+
+
+class _Imager:
+    """One imager of a view: cached rays and static layer, and per-frame compositing."""
+
+    def __init__(self, name: str, cam: Camera, static: _Geometry, shader: _Shader, scene: Scene):
+        self.name = name
+        self.kind: Literal["rgb", "ir"] = "rgb" if name == "rgb" else "ir"
+        self.cam = cam
+        self.w, self.h = cam.width, cam.height
+        self.n = self.w * self.h
+        self.origin = cam.center
+        self.dirs, self.dz = _pixel_dirs(cam)
+        self.shader = shader
+        self.scene = scene
+        hits = static.cast(self.origin.astype(np.float32), self.dirs)
+        self.t_static = hits.t
+        self.color_static = self._shade_hits(static, hits, np.arange(self.n))
+        self._prev = None
+        self._prev_uv = None
+        enc = _encode_rgb if self.kind == "rgb" else _encode_ir
+        gain = shader.sensor.exposure if self.kind == "rgb" else shader.sensor.ir_gain
+        self.base = enc(self.color_static, gain)
+        self._enc, self._gain = enc, gain
+
+    def _shade_hits(self, geom: _Geometry, hits: _Hits, idx) -> np.ndarray:
+        """Shade the opaque hits of rays ``idx`` (pixel indices; hits aligned with them)."""
+        m = len(idx)
+        out = np.zeros((m, 3) if self.kind == "rgb" else m, np.float32)
+        ok = np.flatnonzero(hits.obj >= 0)
+        if ok.size == 0:
+            return out
+        full = ok.size == m
+        d = (self.dirs if m == self.n else self.dirs[idx]) if full else self.dirs[idx[ok]]
+        t = hits.t if full else hits.t[ok]
+        obj = hits.obj if full else hits.obj[ok]
+        p = self.origin.astype(np.float32) + d * t.astype(np.float32)[:, None]
+        n = self._normals(geom, hits, None if full else ok, obj)
+        # Face the viewer.
+        flip = _dot(n, d) > 0
+        n[flip] *= -1
+        q = p  # texture coordinates: the object's frame
+        for i, T in enumerate(geom.from_world):
+            if np.array_equal(T, np.eye(4)):
+                continue
+            if len(geom.objects) == 1:
+                q = _apply(T, p)
+                break
+            sel = np.flatnonzero(obj == i)
+            if sel.size:
+                if q is p:
+                    q = p.copy()
+                q[sel] = _apply(T, p[sel])
+        surfaces = [o.surface for o in geom.objects]
+        res = self.shader.shade(self.kind, surfaces, obj, p, q, n, d)
+        if full:
+            return res
+        out[ok] = res
+        return out
+
+    def _normals(self, geom: _Geometry, hits: _Hits, ok, obj) -> np.ndarray:
+        """Face normals, or interpolated vertex normals on smooth surfaces; float32 (n, 3)."""
+        n = np.array(hits.normal if ok is None else hits.normal[ok], dtype=np.float32)
+        smooth = [i for i, o in enumerate(geom.objects) if o.surface.smooth]
+        if not smooth:
+            return n
+        prim = hits.prim if ok is None else hits.prim[ok]
+        uv = hits.uv if ok is None else hits.uv[ok]
+        for i in smooth:
+            s = np.flatnonzero(obj == i)
+            if s.size == 0:
+                continue
+            f = geom.faces[i][prim[s].astype(np.intp)]
+            vn = geom.smooth_normals(i)
+            u, v = uv[s, 0:1], uv[s, 1:2]
+            nn = vn[f[:, 0]] * (1 - u - v) + vn[f[:, 1]] * u + vn[f[:, 2]] * v
+            n[s] = nn / np.maximum(np.sqrt(_dot(nn, nn)), 1e-12)[:, None]
+        return n
+
+    def roi(self, fr: _Frame) -> np.ndarray:
+        """Pixels (flat indices) whose rays may meet a moving part at this frame.
+
+        The first frame (or one rendered out of order) takes the projected convex hulls of the
+        parts' oriented bounding boxes, grown by 2 pixels. The next frame takes the previous
+        frame's silhouette of each part (every pixel whose ray met it, in front of the static
+        layer or behind it), grown by the largest image motion of a corner of its box between
+        the two frames plus a margin: a rigid motion moves no point of a box farther than its
+        farthest-moving corner (up to perspective, which the margin covers). A part that reaches
+        out of the image also adds its hull within that distance of the border, where points
+        come in from outside; one crossing the camera's near plane takes its whole hull.
+        """
+        uvs, whole = {}, {}
+        for i, c in fr.corners.items():
+            uvs[i] = _projected_points(self.cam, c)
+            whole[i] = _in_front(self.cam, c)
+        prev = self._prev
+        self._prev_uv = {i: (uv if whole[i] else None) for i, uv in uvs.items()}
+        if prev is None or prev[0] != fr.index - 1 or prev[2] is None:
+            return self._hull_roi(uvs)
+        import cv2
+
+        mask = np.zeros((self.h, self.w), np.uint8)
+        pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)
+        for i, uv in uvs.items():
+            old = prev[2].get(i)
+            if uv is None:
+                continue  # behind the camera
+            if old is None or not whole[i]:
+                _fill_hull(mask, uv, pad)  # crossing the camera's near plane: its whole hull
+                continue
+            motion = float(np.max(np.linalg.norm(uv - old, axis=1)))
+            r = int(np.ceil(motion * 1.3 + 2.0))
+            both = np.vstack([uv, old])
+            if np.any((both < -0.5) | (both > [self.w - 0.5, self.h - 0.5])):
+                # Partly outside the image: what enters through the border comes from within r
+                # of it, so add the part's hull near the border.
+                hull = np.zeros_like(mask)
+                _fill_hull(hull, uv, pad)
+                hull[r:self.h - r, r:self.w - r] = 0
+                mask |= hull
+            sil = prev[1][prev[3] == i]
+            if sil.size == 0:
+                continue
+            vv, uu = np.divmod(sil, self.w)
+            v0, v1 = max(vv.min() - r, 0), min(vv.max() + r + 1, self.h)
+            u0, u1 = max(uu.min() - r, 0), min(uu.max() + r + 1, self.w)
+            m = np.zeros((v1 - v0, u1 - u0), np.uint8)
+            m[vv - v0, uu - u0] = 1
+            # A square kernel is separable (fast) and covers the disc of radius r.
+            m = cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+            mask[v0:v1, u0:u1] |= m
+        return np.flatnonzero(mask.ravel())
+
+    def _hull_roi(self, uvs) -> np.ndarray:
+        pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)  # edges bow under distortion
+        allm = np.zeros((self.h, self.w), np.uint8)
+        for uv in uvs.values():
+            if uv is not None:
+                _fill_hull(allm, uv, pad)
+        return np.flatnonzero(allm.ravel())
+
+    def trace(self, fr: _Frame, idx: np.ndarray, rim_cos: float):
+        """Follow rays ``idx`` through the moving parts.
+
+        A ray that meets glass first gets the glass's two front interfaces (Fresnel reflection,
+        tint) and its two back ones (tint) at the front's incidence, then continues in the scene
+        without the glass; one that meets water gets its interface and tint and continues in the
+        opaque scene. Refraction is ignored: what lies behind is seen straight through.
+
+        Returns
+        -------
+        sel : (m,) int
+            The rays (indices into ``idx``) whose first surface is a moving part; the others
+            see the static layer unchanged.
+        color : (m, 3) or (m,) float32
+            Linear colour or IR intensity of those rays.
+        first_role : (m,) int8
+            Role of their first surface.
+        sensed : (m,) float
+            Distance to the surface the depth camera locks onto.
+        through : (m,) bool
+            That surface was seen through a transparent one.
+        """
+        att = self.scene.attached_objects
+        roles = np.array([_ROLES[o.role] for o in att] + [0], np.int8)
+        kinds = np.array([{"opaque": 0, "glass": 1, "water": 2}[o.surface.kind] for o in att] + [-1], np.int8)
+        tints = np.sqrt(np.array([o.surface.color for o in att] + [(1, 1, 1)], np.float32))
+        origin32 = self.origin.astype(np.float32)
+        geom = fr.geometry
+        h0 = geom.cast(origin32, self.dirs[idx])
+        met = h0.obj >= 0
+        self._silhouette = idx[met]
+        self._silhouette_obj = h0.obj[met]
+        fo = h0.obj[met].copy()
+        fo[np.isin(fo, fr.filling_index)] = -2
+        self._first_moving = fo
+        sel = np.flatnonzero(met & (h0.t < self.t_static[idx]))
+        m = sel.size
+        rgb = self.kind == "rgb"
+        C = np.zeros((m, 3) if rgb else m, np.float32)
+        T = np.ones((m, 3) if rgb else m, np.float32)
+        sensed = np.full(m, np.nan)
+        through = np.zeros(m, bool)
+        if m == 0:
+            return sel, C, np.zeros(0, np.int8), sensed, through
+        pix = idx[sel]
+        hits = _Hits(h0.t[sel], h0.obj[sel], h0.prim[sel], h0.uv[sel], h0.normal[sel])
+        gobj0 = geom.global_index[hits.obj]
+        first = roles[gobj0]
+        if not np.any(kinds[gobj0] > 0):  # all opaque: one shading pass, no layers
+            C = self._shade_hits(geom, hits, pix)
+            return sel, C, first, hits.t.astype(np.float64), through
+        d = self.dirs[pix].astype(np.float64)
+        t_static = self.t_static[pix].astype(np.float64)
+        term_static = np.zeros(m, bool)
+        groups = [(0, np.arange(m), hits)]  # (stage, rays, their hits in that stage's scene)
+        while groups:
+            stage, active, hits = groups.pop(0)
+            g = fr.stages[stage]
+            t_abs = hits.t.astype(np.float64)
+            gobj = g.global_index[hits.obj]
+            hit = (hits.obj >= 0) & (t_abs < t_static[active])
+            term_static[active[~hit]] = True
+            k = np.where(hit, kinds[gobj], -1)
+            opaque = np.flatnonzero(k == 0)
+            if opaque.size:
+                a = active[opaque]
+                sub = _Hits(t_abs[opaque], hits.obj[opaque], hits.prim[opaque], hits.uv[opaque],
+                            hits.normal[opaque])
+                C[a] += T[a] * self._shade_hits(g, sub, pix[a])
+                unset = np.isnan(sensed[a])
+                sensed[a[unset]] = t_abs[opaque][unset]
+            clear = np.flatnonzero(k > 0)
+            if clear.size == 0:
+                continue
+            a = active[clear]
+            n = hits.normal[clear].astype(np.float64)
+            dd = d[a]
+            dn = _dot(n, dd)
+            cosi = np.abs(dn)
+            n_f = np.where((dn > 0)[:, None], -n, n)
+            glass = k[clear] == 1
+            f0 = np.where(glass, 0.04, 0.02)
+            F = (f0 + (1 - f0) * (1 - cosi) ** 5).astype(np.float32)
+            half = self.shader.light - dd
+            half /= np.linalg.norm(half, axis=1, keepdims=True)
+            spec = (np.clip(_dot(n_f, half), 0, 1) ** 80).astype(np.float32)
+            oc = gobj[clear]
+            # Glass: reflections of the two front interfaces; tint and loss of all four.
+            n_front = np.where(glass, 2, 1).astype(np.float32)
+            loss = (1 - F) ** np.where(glass, 4, 2).astype(np.float32)
+            refl_share = 1 - (1 - F) ** n_front
+            if rgb:
+                env = np.float32(0.75 * (self.shader.ambient + (1 - self.shader.ambient) * 0.7))
+                C[a] += T[a] * (refl_share * env + F * 1.5 * spec)[:, None]
+                T[a] *= loss[:, None] * np.where(glass[:, None], tints[oc] ** 2, tints[oc])
+            else:
+                C[a] += T[a] * (refl_share * 0.2 + F * spec)
+                T[a] *= loss * np.where(glass, np.float32(0.97), np.float32(0.7))
+            # Depth: a transparent surface returns depth only at grazing incidence (its
+            # silhouette) and on the rim's flat top; elsewhere the camera sees through it.
+            tc = t_abs[clear]
+            p_local = _apply(fr.inv, self.origin + dd * tc[:, None])
+            n_local_z = _dot(n, fr.inv[2, :3])
+            rim = (cosi < rim_cos) | ((n_local_z > 0.9) & (p_local[:, 2] > fr.rim_height - 1e-4)
+                                      & (roles[oc] == _ROLES["container"]))
+            unset = np.isnan(sensed[a])
+            sensed[a[rim & unset]] = tc[rim & unset]
+            through[a[~rim & unset]] = True
+            for nxt, which in ((1, glass), (2, ~glass)):
+                rays = a[which]
+                if rays.size == 0:
+                    continue
+                if nxt <= stage:  # water behind water cannot happen; stop rather than loop
+                    term_static[rays] = True
+                    continue
+                dr = self.dirs[pix[rays]]
+                groups.append((nxt, rays, fr.stages[nxt].cast(origin32, dr)))
+        s = np.flatnonzero(term_static)
+        if s.size:
+            C[s] += T[s] * self.color_static[pix[s]]
+            unset = np.isnan(sensed[s])
+            sensed[s[unset]] = t_static[s[unset]]
+        return sel, C, first, sensed, through
+
+    def render(self, fr: _Frame, rim_cos: float):
+        """Composite the frame; returns (image int16 flat, first-role image, amodal, sensed, through,
+        moving pixel indices)."""
+        idx = self.roi(fr)
+        img = self.base.copy()
+        role = np.zeros(self.n, np.int8)
+        sensed = self.t_static.copy()
+        through = np.zeros(self.n, bool)
+        amodal = np.zeros(self.n, bool)
+        self._silhouette = np.zeros(0, np.int64)
+        self._silhouette_obj = np.zeros(0, np.int32)
+        if idx.size:
+            sel, C, first, s, th = self.trace(fr, idx, rim_cos)
+            pix = idx[sel]
+            img[pix] = self._enc(C, self._gain)
+            role[pix] = first
+            sensed[pix] = s
+            through[pix] = th
+            # Amodal: the container wherever it is the first moving surface, or the filling
+            # (seen through the open top, the container is behind it); where the hand, the arm or
+            # a static surface comes first, ask the container alone.
+            fo = self._first_moving
+            cont = np.isin(fo, fr.container_index) | (fo == -2)
+            amodal[self._silhouette[cont]] = True
+            ask = self._silhouette[~cont]
+            if ask.size and fr.container.objects:
+                # Only where the container's box projects (the arm covers much else).
+                hull = np.zeros((self.h, self.w), np.uint8)
+                for i in fr.container_index:
+                    uv = _projected_points(self.cam, fr.corners[i])
+                    if uv is not None:
+                        _fill_hull(hull, uv, 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0))
+                ask = ask[hull.reshape(-1)[ask] > 0]
+            if ask.size and fr.container.objects:
+                hc = fr.container.cast(self.origin.astype(np.float32), self.dirs[ask])
+                amodal[ask[hc.obj >= 0]] = True
+        self._prev = (fr.index, self._silhouette, self._prev_uv, self._silhouette_obj)
+        return img, role, amodal, sensed, through, idx
+
+# -- views ----------------------------------------------------------------------------------------
+
+
+class ViewRenderer:
+    """Renders the frames of one view of a scene, caching its static layer.
+
+    Parameters
+    ----------
+    scene : Scene
+    view : View
+        Must have extrinsics (use :func:`~recon.scene.rig_for_scene` for the worn view) and the
+        imagers ``rgb``, ``ir1``, ``ir2``.
+    sensor : SensorConfig
+    rng : numpy Generator
+        Seeds the noise pool.
+    scale : float
+        Render at this fraction of the calibrated resolution (``Intrinsics.scaled``).
+    """
+
+    def __init__(self, scene: Scene, view: View, *, sensor: SensorConfig = SensorConfig(),
+                 rng: np.random.Generator, scale: float = 1.0, _frames: dict | None = None,
+                 _pool: NoisePool | None = None):
+        missing = {"rgb", "ir1", "ir2"} - set(view.imagers)
+        if missing:
+            raise ValueError(f"view {view.name} lacks imagers {sorted(missing)}")
+        if not view.has_extrinsics:
+            raise ValueError(f"view {view.name} has no extrinsics: pass it through rig_for_scene")
+        self.scene, self.view, self.sensor = scene, view, sensor
+        self.rng = rng
+        cams = {}
+        for k in ("rgb", "ir1", "ir2"):
+            cam = view.camera(k)
+            if scale != 1.0:
+                cam = cam.with_intrinsics(cam.intrinsics.scaled(scale))
+            cams[k] = cam
+        self.cams = cams
+        ir1 = cams["ir1"]
+        p2w = ir1.camera_to_world.copy()
+        p2w[:3, 3] += ir1.R.T @ np.asarray(D435_PROJECTOR_OFFSET)
+        shader = _Shader(scene, sensor, np.linalg.inv(p2w))
+        static = _StaticCache.get(scene)
+        self.imagers = {k: _Imager(k, cams[k], static, shader, scene) for k in ("ir2", "ir1", "rgb")}
+        self._frames = _frames if _frames is not None else {}
+        self._corners = _attached_corners(scene)
+        n_max = max(im.n * (3 if im.kind == "rgb" else 1) for im in self.imagers.values())
+        if _pool is not None and _pool.size >= n_max:
+            self.pool = _pool.fork(rng)
+        else:
+            self.pool = NoisePool(rng, int(n_max * 1.5))
+        self._stereo_init()
+
+    def _frame(self, frame: int) -> _Frame:
+        if not 0 <= frame < self.scene.n_frames:
+            raise IndexError(f"frame {frame} out of range (scene has {self.scene.n_frames})")
+        if frame not in self._frames:
+            self._frames[frame] = _Frame(self.scene, frame, self._corners)
+        return self._frames[frame]
+
+    # Stereo occlusion: a point seen by ir1 must also be seen by ir2, i.e. not lie behind the
+    # surface ir2 sees at its projection (checked against the 2x2 nearest ir2 pixels).
+    def _ir2_lookup(self, points: np.ndarray):
+        """Flat index of the top-left of the 2x2 ir2 pixels around each point's projection,
+        whether it falls on ir2's image at all, and its depth in ir2."""
+        cam2 = self.cams["ir2"]
+        u, v, z = _project_fast(cam2, points.astype(np.float32, copy=False))
+        w2, h2 = cam2.width, cam2.height
+        with np.errstate(invalid="ignore"):
+            inside = (u > -0.5) & (u < w2 - 0.5) & (v > -0.5) & (v < h2 - 0.5) & (z > 0)
+            u0 = np.clip(np.where(inside, u, 0), 0, max(w2 - 2, 0)).astype(np.int32)
+            v0 = np.clip(np.where(inside, v, 0), 0, max(h2 - 2, 0)).astype(np.int32)
+        return v0 * np.int32(w2) + u0, inside, z
+
+    def _visible_in_ir2(self, base, inside, z2, zmap2: np.ndarray) -> np.ndarray:
+        w2 = self.cams["ir2"].width
+        zmax = np.maximum(np.maximum(zmap2[base], zmap2[base + 1]),
+                          np.maximum(zmap2[base + w2], zmap2[base + w2 + 1]))
+        return inside & (z2 <= zmax * 1.01 + 0.003)
+
+    def _stereo_init(self) -> None:
+        im1, im2 = self.imagers["ir1"], self.imagers["ir2"]
+        t = im1.t_static
+        ok = np.isfinite(t)
+        pts = im1.origin.astype(np.float32) + im1.dirs * np.where(ok, t, 0.0)[:, None]
+        self._s_base, self._s_inside, self._s_z2 = self._ir2_lookup(pts)
+        self._s_inside &= ok
+        zmap2 = (im2.t_static * im2.dz).astype(np.float32)
+        zmap2[~np.isfinite(zmap2)] = np.inf
+        self._s_vis = self._visible_in_ir2(self._s_base, self._s_inside, self._s_z2, zmap2)
+        # Range of ir2 rows (of the 2x2 blocks) that each ir1 row maps onto.
+        rows2 = (self._s_base // im2.w).reshape(im1.h, im1.w)
+        ins = self._s_inside.reshape(im1.h, im1.w)
+        self._s_row_lo = np.where(ins, rows2, np.iinfo(np.int32).max).min(axis=1)
+        self._s_row_hi = np.where(ins, rows2, -1).max(axis=1)
+
+    def render(self, frame: int) -> RenderedFrame:
+        """Render one frame of this view (fresh sensor noise each call)."""
+        fr = self._frame(frame)
+        cfg = self.sensor
+        out = {}
+        im2, im1, imc = self.imagers["ir2"], self.imagers["ir1"], self.imagers["rgb"]
+        img2, role2, am2, sensed2, _, idx2 = im2.render(fr, cfg.rim_cos)
+        img1, role1, am1, sensed1, through1, idx1 = im1.render(fr, cfg.rim_cos)
+        imgc, rolec, amc, _, _, _ = imc.render(fr, cfg.rim_cos)
+
+        # Depth in the ir1 frame.
+        z1 = (sensed1 * im1.dz).astype(np.float32)
+        invalid = np.zeros(im1.n, bool)
+        if cfg.stereo_occlusion:
+            zmap2 = (sensed2 * im2.dz).astype(np.float32)
+            zmap2[~np.isfinite(zmap2)] = np.inf
+            vis = self._s_vis.copy()
+            # Static ir1 pixels whose ir2 neighbourhood changed, and ir1's moving pixels.
+            if idx2.size:
+                w2 = im2.w
+                near = np.zeros(im2.n, bool)  # 2x2 blocks (by top-left) touching ir2's ROI
+                for off in (0, 1, w2, w2 + 1):
+                    near[np.maximum(idx2 - off, 0)] = True
+                # Only ir1 rows that map onto ROI rows of ir2 can be affected.
+                r0, r1 = idx2[0] // w2 - 1, idx2[-1] // w2
+                rows = np.flatnonzero((self._s_row_hi >= r0) & (self._s_row_lo <= r1))
+                if rows.size:
+                    a, b = rows[0] * im1.w, (rows[-1] + 1) * im1.w
+                    redo = a + np.flatnonzero(near[self._s_base[a:b]] & self._s_inside[a:b])
+                    vis[redo] = self._visible_in_ir2(self._s_base[redo], self._s_inside[redo],
+                                                     self._s_z2[redo], zmap2)
+            if idx1.size:
+                t = sensed1[idx1]
+                ok = np.isfinite(t)
+                pts = im1.origin + im1.dirs[idx1] * np.where(ok, t, 0.0)[:, None]
+                b, ins, zz = self._ir2_lookup(pts)
+                vis[idx1] = self._visible_in_ir2(b, ins & ok, zz, zmap2)
+            invalid |= ~vis
+        th = np.flatnonzero(through1)
+        if th.size:
+            invalid[th[self.pool.uniform(th.size) < cfg.through_dropout]] = True
+        depth = depth_from_range(z1.reshape(im1.h, im1.w), focal=float(im1.cam.K[0, 0]), config=cfg,
+                                 pool=self.pool, invalid=invalid.reshape(im1.h, im1.w))
+
+        def finish(img, im, sigma):
+            noisy = img.reshape(-1) + self.pool.int_normal(img.size, sigma)
+            shape = (im.h, im.w, 3) if im.kind == "rgb" else (im.h, im.w)
+            return np.clip(noisy, 0, 255).astype(np.uint8).reshape(shape)
+
+        for key, img, im, sigma in (("rgb", imgc, imc, cfg.rgb_noise), ("ir1", img1, im1, cfg.ir_noise),
+                                    ("ir2", img2, im2, cfg.ir_noise)):
+            out[key] = finish(img, im, sigma)
+        masks = {}
+        for key, role, am, im in (("rgb", rolec, amc, imc), ("ir1", role1, am1, im1),
+                                  ("ir2", role2, am2, im2)):
+            visible = (role == _ROLES["container"]) | (role == _ROLES["filling"])
+            masks[f"mask_{key}"] = visible.reshape(im.h, im.w)
+            masks[f"amodal_{key}"] = am.reshape(im.h, im.w)
+        return RenderedFrame(view=self.view.name, frame=frame, rgb=out["rgb"], ir1=out["ir1"],
+                             ir2=out["ir2"], depth=depth, **masks)
+
+
+class _StaticCache:
+    """The static ray-casting scene of a Scene, built once (Scenes are immutable)."""
+
+    @classmethod
+    def get(cls, scene: Scene) -> _Geometry:
+        geom = getattr(scene, "_fm_static", None)
+        if geom is None:
+            objs = scene.static_objects
+            geom = _Geometry(objs, [np.asarray(o.mesh.vertices) for o in objs])
+            object.__setattr__(scene, "_fm_static", geom)
+        return geom
+
+
+def render_view(scene: Scene, view: View, *, frame: int, rng: np.random.Generator,
+                sensor: SensorConfig = SensorConfig(), scale: float = 1.0) -> RenderedFrame:
+    """Render one frame of one view (builds the view's static layer: prefer
+    :func:`render_recording` or :class:`ViewRenderer` for several frames)."""
+    return ViewRenderer(scene, view, sensor=sensor, rng=rng, scale=scale).render(frame)
+
+
+def _prepare(scene: Scene, rig: Rig, rng: np.random.Generator, views: Sequence[str] | None,
+             sensor: SensorConfig, scale: float):
+    rig = rig_for_scene(rig, scene)
+    chosen = [v for v in rig if views is None or v.name in views]
+    if views is not None:
+        unknown = set(views) - {v.name for v in rig}
+        if unknown:
+            raise KeyError(f"rig has no views {sorted(unknown)} (has {list(rig.names)})")
+    # One child generator per view of the rig: the noise of a view does not depend on which
+    # other views are rendered, nor on their order or threads. One pool of noise for all.
+    kids = rng.spawn(len(rig) + 1)
+    children = dict(zip(rig.names, kids))
+    n_max = max(v.intrinsics[k].width * v.intrinsics[k].height * 3 for v in chosen for k in v.imagers)
+    n_max = int(np.ceil(n_max * scale * scale)) + 1
+    pool = NoisePool(kids[-1], int(n_max * 1.5))
+    for sigma in (sensor.rgb_noise, sensor.ir_noise):
+        pool.int_normal(1, sigma)  # build the integer tables before any thread reads them
+    return chosen, children, pool
+
+
+def iter_recording(scene: Scene, rig: Rig, *, rng: np.random.Generator,
+                   sensor: SensorConfig = SensorConfig(), scale: float = 1.0,
+                   views: Sequence[str] | None = None) -> Iterator[RenderedFrame]:
+    """Frames of every view, view after view (frame order within a view), one at a time.
+
+    Views without extrinsics (CCM c4) are posed from the scene's ``head_pose`` (the worn
+    device). Gives the same frames as :func:`render_recording` with the same ``rng`` state.
+    """
+    chosen, children, pool = _prepare(scene, rig, rng, views, sensor, scale)
+    frames: dict = {}  # moving geometry per frame, shared by the views
+    for v in chosen:
+        r = ViewRenderer(scene, v, sensor=sensor, rng=children[v.name], scale=scale, _frames=frames,
+                         _pool=pool)
+        for f in range(scene.n_frames):
+            yield r.render(f)
+
+
+def render_recording(scene: Scene, rig: Rig, *, rng: np.random.Generator,
+                     sensor: SensorConfig = SensorConfig(), scale: float = 1.0,
+                     views: Sequence[str] | None = None, workers: int = 2) -> dict[str, list[RenderedFrame]]:
+    """Render all frames of all views: ``{view name: [frame 0, frame 1, ...]}``.
+
+    Parameters
+    ----------
+    scene : Scene
+    rig : Rig
+        E.g. the real CCM calibrations (``calib.read_ccm_calibration``) or :func:`random_rig`;
+        views without extrinsics (CCM c4) are posed from the scene's ``head_pose``.
+    rng : numpy Generator
+    sensor : SensorConfig
+    scale : float
+        Fraction of the calibrated resolution.
+    views : sequence of str, optional
+        Only these views.
+    workers : int
+        Views rendered in parallel threads (Open3D and numpy release the GIL); the result does
+        not depend on it.
+    """
+    chosen, children, pool = _prepare(scene, rig, rng, views, sensor, scale)
+    frames = {f: _Frame(scene, f, _attached_corners(scene)) for f in range(scene.n_frames)}
+    _StaticCache.get(scene)
+
+    def one(v: View) -> list[RenderedFrame]:
+        r = ViewRenderer(scene, v, sensor=sensor, rng=children[v.name], scale=scale, _frames=frames,
+                         _pool=pool)
+        return [r.render(f) for f in range(scene.n_frames)]
+
+    if workers <= 1 or len(chosen) <= 1:
+        results = [one(v) for v in chosen]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            results = list(ex.map(one, chosen))
+    return {v.name: res for v, res in zip(chosen, results)}

@@ -1,0 +1,388 @@
+"""Rendering: masks against projected ground truth, the depth noise model, stereo, glass."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from calib import Intrinsics, Rig, View, look_at, read_ccm_calibration
+from recon.containers import BoxContainer, ccm_container
+from recon.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
+from recon.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
+from recon.sensor import SensorConfig, depth_noise_std
+
+
+@pytest.fixture(scope="module")
+def ccm_rig(shared_data) -> Rig:
+    d = shared_data / "ccm_id12_0000" / "calib"
+    return Rig({f"c{i}": read_ccm_calibration(d / f"c{i}_calib.pickle") for i in range(1, 5)})
+
+
+def crop(intr: Intrinsics, u0: int, v0: int, w: int, h: int) -> Intrinsics:
+    """The same imager's pixels [u0, u0 + w) x [v0, v0 + h): real focal length, fewer rays."""
+    K = np.array(intr.K)
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    return Intrinsics(K=K, width=w, height=h, dist=intr.dist)
+
+
+def crop_view(view: View, boxes: dict[str, tuple[int, int, int, int]]) -> View:
+    intr = {k: crop(view.intrinsics[k], *boxes[k]) for k in view.imagers}
+    return View(name=view.name, intrinsics=intr, extrinsics=view.extrinsics)
+
+
+def raster(cam, mesh: trimesh.Trimesh) -> np.ndarray:
+    """Exact pixel-centre coverage of a mesh's projection (union of its projected triangles).
+
+    A pixel is covered when its centre lies inside or on the edge of a triangle, tested with
+    edge functions on every pixel centre of the triangle's bounding box.
+    """
+    uv, z = cam.project(mesh.vertices)
+    assert np.all(z > 0)
+    out = np.zeros((cam.height, cam.width), bool)
+    tri = uv[mesh.faces]  # (F, 3, 2)
+    lo = np.ceil(tri.min(axis=1)).astype(int)
+    hi = np.floor(tri.max(axis=1)).astype(int)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [cam.width - 1, cam.height - 1])
+    keep = np.all(hi >= lo, axis=1)
+    tri, lo, size = tri[keep], lo[keep], (hi - lo + 1)[keep]
+    # Bucket triangles by bounding-box size so that each bucket is one vectorised test.
+    for s in np.unique(size.max(axis=1)):
+        sel = size.max(axis=1) == s
+        t, l0 = tri[sel], lo[sel]
+        g = np.arange(s)
+        gu, gv = np.meshgrid(g, g)
+        pu = l0[:, 0, None] + gu.ravel()[None]  # (k, s*s)
+        pv = l0[:, 1, None] + gv.ravel()[None]
+        inside = np.ones(pu.shape, bool)
+        area = ((t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1])
+                - (t[:, 1, 1] - t[:, 0, 1]) * (t[:, 2, 0] - t[:, 0, 0]))
+        sign = np.where(area >= 0, 1.0, -1.0)[:, None]
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            e = ((t[:, b, 0] - t[:, a, 0])[:, None] * (pv - t[:, a, 1][:, None])
+                 - (t[:, b, 1] - t[:, a, 1])[:, None] * (pu - t[:, a, 0][:, None]))
+            inside &= sign * e >= -1e-9
+        inside &= (pu < cam.width) & (pv < cam.height)
+        out[pv[inside], pu[inside]] = True
+    return out
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def container_boxes(view: View, scene: Scene, frame: int, margin: int = 12):
+    """Crop rectangle per imager around the container's projection (clipped to the image)."""
+    mesh = scene.container_mesh(frame)
+    boxes = {}
+    for k in view.imagers:
+        cam = view.camera(k)
+        uv, _ = cam.project(mesh.vertices)
+        u0 = max(int(np.floor(uv[:, 0].min())) - margin, 0)
+        v0 = max(int(np.floor(uv[:, 1].min())) - margin, 0)
+        u1 = min(int(np.ceil(uv[:, 0].max())) + margin, cam.width)
+        v1 = min(int(np.ceil(uv[:, 1].max())) + margin, cam.height)
+        assert u1 - u0 > 2 * margin and v1 - v0 > 2 * margin, f"container not in view {view.name}/{k}"
+        boxes[k] = (u0, v0, u1 - u0, v1 - v0)
+    return boxes
+
+
+@pytest.mark.parametrize("cid", [5, 7])
+def test_masks_match_projected_ground_truth(ccm_rig, cid):
+    rng = np.random.default_rng(cid)
+    scene = random_scene(rng, container=ccm_container(cid), filling_type="rice", filling_fraction=0.5,
+                         n_frames=3, hand=False)
+    rig = rig_for_scene(ccm_rig, scene)
+    for view in rig:
+        frame = 2
+        v = crop_view(view, container_boxes(view, scene, frame))
+        fr = ViewRenderer(scene, v, rng=rng).render(frame)
+        gt_mesh = scene.container_mesh(frame)
+        for imager in ("rgb", "ir1", "ir2"):
+            gt = raster(v.camera(imager), gt_mesh)
+            assert gt.sum() > 300
+            assert iou(fr.mask(imager, amodal=True), gt) >= 0.998, (view.name, imager)
+            # Nothing occludes a container without a hand: visible == amodal.
+            assert iou(fr.mask(imager), gt) >= 0.998, (view.name, imager)
+
+
+def test_hand_occludes_but_amodal_mask_stays_whole(ccm_rig):
+    rng = np.random.default_rng(1)
+    scene = random_scene(rng, container=ccm_container(1), filling_type="pasta", filling_fraction=0.9,
+                         n_frames=2, held=True)
+    rig = rig_for_scene(ccm_rig, scene)
+    hidden = []
+    for view in rig:
+        v = crop_view(view, container_boxes(view, scene, 1, margin=40))
+        fr = ViewRenderer(scene, v, rng=rng).render(1)
+        gt = raster(v.camera("rgb"), scene.container_mesh(1))
+        assert iou(fr.amodal_rgb, gt) >= 0.998, view.name
+        assert not np.any(fr.mask_rgb & ~fr.amodal_rgb)
+        hidden.append(1 - fr.mask_rgb.sum() / fr.amodal_rgb.sum())
+    assert max(hidden) > 0.03, hidden  # the hand hides part of the container somewhere
+
+
+def test_sequential_frames_equal_fresh_renders(ccm_rig):
+    """The per-frame region of interest (grown from the previous frame) misses nothing."""
+    rng = np.random.default_rng(4)
+    scene = random_scene(rng, container=ccm_container(4), filling_type="water", filling_fraction=0.9,
+                         n_frames=4, motion=0.05)
+    rig = rig_for_scene(ccm_rig, scene)
+    for name in ("c3", "c4"):
+        seq = ViewRenderer(scene, rig[name], rng=rng, scale=0.25)
+        for f in range(4):
+            a = seq.render(f)
+            b = ViewRenderer(scene, rig[name], rng=rng, scale=0.25).render(f)
+            for k in ("mask_rgb", "mask_ir1", "mask_ir2", "amodal_rgb", "amodal_ir1", "amodal_ir2"):
+                assert np.array_equal(getattr(a, k), getattr(b, k)), (name, f, k)
+            assert a.mask_rgb.sum() > 0
+
+
+def plane_scene(cam, z0: float, *, objects=(), container_pose=None) -> Scene:
+    """A wall facing ``cam`` at depth ``z0`` (m) along its optical axis; the container far behind."""
+    slab = trimesh.creation.box(extents=(6.0, 6.0, 0.02))
+    slab.apply_translation([0, 0, z0 + 0.01])
+    slab.apply_transform(cam.camera_to_world)
+    wall = SceneObject("wall", slab, Surface((0.7, 0.7, 0.7), 0.7))
+    c = ccm_container(9)
+    if container_pose is None:
+        container_pose = pose_matrix(np.eye(3), cam.center + 20 * cam.R[2])
+    objs = (wall, *objects, SceneObject("container", c.solid_mesh(), Surface(), role="container"))
+    return Scene(container=c, poses=container_pose[None], filling_type="none", filling_fraction=0.0,
+                 objects=objs, head_pose=np.eye(4))
+
+
+def small_view(view: View, w: int = 320, h: int = 160) -> View:
+    """Centre crops of every imager at the real focal length."""
+    boxes = {}
+    for k in view.imagers:
+        intr = view.intrinsics[k]
+        cx, cy = intr.K[0, 2], intr.K[1, 2]
+        boxes[k] = (int(cx) - w // 2, int(cy) - h // 2, w, h)
+    return crop_view(view, boxes)
+
+
+@pytest.mark.parametrize("z0", [0.5, 1.5])
+def test_depth_noise_follows_the_stereo_model(ccm_rig, z0):
+    view = small_view(ccm_rig["c1"])
+    cam = view.camera("ir1")
+    sensor = SensorConfig()
+    scene = plane_scene(cam, z0)
+    r = ViewRenderer(scene, view, rng=np.random.default_rng(0), sensor=sensor)
+    d = np.concatenate([r.render(0).depth.ravel() for _ in range(3)]).astype(np.float64)
+    valid = d[d > 0]
+    assert valid.size > 0.5 * d.size
+    assert np.all(valid == np.round(valid))  # integer millimetres
+    sigma = depth_noise_std(z0, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel)
+    expected = np.sqrt((sigma * 1000) ** 2 + 1 / 12)  # plus 1 mm quantisation
+    measured = valid.std()
+    assert measured == pytest.approx(expected, rel=0.2), (measured, expected)
+    assert valid.mean() == pytest.approx(z0 * 1000, abs=0.3)
+    # Dropouts are rare on a plain wall; the rest of the invalid pixels are those ir2 cannot see.
+    w = view.intrinsics["ir1"].width
+    disparity = cam.K[0, 0] * sensor.baseline / z0
+    seen_by_ir2 = 1 - disparity / w
+    assert (d > 0).mean() == pytest.approx(seen_by_ir2 * (1 - sensor.dropout), abs=0.02)
+
+
+def test_ir_pair_disparity_is_focal_times_baseline_over_depth(ccm_rig):
+    view = small_view(ccm_rig["c2"], w=400, h=100)
+    cam1, cam2 = view.camera("ir1"), view.camera("ir2")
+    z0 = 1.0
+    fr = render_view(plane_scene(cam1, z0), view, frame=0, rng=np.random.default_rng(2),
+                     sensor=SensorConfig(ir_noise=0.0))
+    a, b = fr.ir1.astype(float), fr.ir2.astype(float)
+    baseline = np.linalg.norm(cam2.center - cam1.center)
+    expected = cam1.K[0, 0] * baseline / z0
+    shifts = np.arange(10, 60)
+    # ir2 sits at +x of ir1: a point at column u in ir1 appears at u - disparity in ir2.
+    score = [np.corrcoef(a[:, 80:320].ravel(), b[:, 80 - s : 320 - s].ravel())[0, 1] for s in shifts]
+    best = shifts[int(np.argmax(score))]
+    assert abs(best - expected) <= 1.0, (best, expected)
+    assert max(score) > 0.8  # the dots are what matches
+
+
+def test_glass_is_seen_through_except_at_its_rim(ccm_rig):
+    glass = ccm_container(4)  # green glass: 3 mm walls, 14 mm base
+    base = ccm_rig["c1"]
+    eye, target = np.array([0.0, -0.62, 0.33]), np.array([0.0, 0.0, 0.05])
+    R, t = look_at(eye, target)
+    device = np.linalg.inv(pose_matrix(R, t))
+    wall = trimesh.creation.box(extents=(4.0, 0.02, 4.0))
+    wall.apply_translation([0, 0.5, 0])
+    surf = Surface(glass.color, 0.6, kind="glass")
+    scene = Scene(container=glass, poses=np.eye(4)[None], filling_type="none", filling_fraction=0.0,
+                  objects=(SceneObject("wall", wall, Surface((0.7, 0.7, 0.7), 0.7)),
+                           SceneObject("container", glass.solid_mesh(), surf, role="container")),
+                  head_pose=device)
+    posed = worn_view(base, scene)
+    view = crop_view(posed, container_boxes(posed, scene, 0, margin=15))
+    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
+    fr = ViewRenderer(scene, view, rng=np.random.default_rng(3), sensor=sensor).render(0)
+    cam = view.camera("ir1")
+    depth = fr.depth.astype(float) / 1000
+    glass_px = fr.amodal_ir1
+    assert glass_px.sum() > 2000
+
+    # Exact depths along each pixel's ray: of the wall behind, and of the rim's plane z = H.
+    v, u = np.nonzero(np.ones_like(depth, bool))
+    o, d = cam.rays(np.column_stack([u, v]).astype(float))
+    dz = d @ cam.R[2]
+    z_wall = ((0.49 - o[:, 1]) / d[:, 1] * dz).reshape(depth.shape)
+    z_rim = ((glass.height - o[:, 2]) / d[:, 2] * dz).reshape(depth.shape)
+    sigma = depth_noise_std(1.1, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel)
+
+    # The rim: the flat top annulus of the wall, projected.
+    rim = trimesh.creation.annulus(r_min=glass.width_top / 2 - glass.wall, r_max=glass.width_top / 2,
+                                   height=1e-6, sections=256)
+    rim.apply_translation([0, 0, glass.height])
+    rim_px = raster(cam, rim) & glass_px
+    assert rim_px.sum() > 50
+    ok = depth[rim_px] > 0
+    assert ok.mean() > 0.8
+    assert np.abs(depth[rim_px][ok] - z_rim[rim_px][ok]).max() < 0.004
+
+    # The body: away from the rim and the silhouette, depth is invalid or the wall's.
+    body = cv2.erode(glass_px.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    body &= ~cv2.dilate(rim_px.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert body.sum() > 1000
+    valid = depth[body] > 0
+    assert valid.mean() == pytest.approx(1 - sensor.through_dropout, abs=0.06)
+    err = np.abs(depth[body][valid] - z_wall[body][valid])
+    assert np.quantile(err, 0.99) < 5 * sigma + 0.001
+    # The glass itself (at ~0.65 m) is reported on the body only where the inner wall is seen at
+    # grazing incidence through the opening (a few pixels).
+    assert np.mean(depth[body][valid] > 1.0) > 0.995
+
+    # Colour: the green glass tints the grey wall behind it; the wall stays grey.
+    body_rgb = cv2.erode(fr.amodal_rgb.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    inside = fr.rgb[body_rgb].astype(float).mean(axis=0)
+    outside = fr.rgb[~cv2.dilate(fr.amodal_rgb.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)]
+    outside = outside.astype(float).mean(axis=0)
+    assert abs(outside[1] / outside[0] - 1) < 0.02
+    assert inside[1] / inside[0] > 1.1 and inside[1] < outside[1]
+
+
+def test_render_recording_outputs(ccm_rig):
+    rng = np.random.default_rng(8)
+    scene = random_scene(rng, container=ccm_container(8), filling_type="pasta", filling_fraction=0.5,
+                         n_frames=2)
+    rec = render_recording(scene, ccm_rig, rng=np.random.default_rng(0), scale=0.125)
+    assert list(rec) == ["c1", "c2", "c3", "c4"]
+    for name, frames in rec.items():
+        assert [f.frame for f in frames] == [0, 1]
+        f = frames[0]
+        assert isinstance(f, RenderedFrame)
+        assert f.rgb.shape == (90, 160, 3) and f.rgb.dtype == np.uint8
+        assert f.ir1.shape == f.ir2.shape == f.depth.shape == (90, 160)
+        assert f.depth.dtype == np.uint16 and f.ir1.dtype == np.uint8
+        assert f.mask_ir1.dtype == bool and f.amodal_ir1.sum() >= f.mask_ir1.sum() > 0
+    # Reproducible, whatever the threads, the iteration or the views chosen.
+    again = render_recording(scene, ccm_rig, rng=np.random.default_rng(0), scale=0.125, workers=1)
+    assert np.array_equal(again["c3"][1].depth, rec["c3"][1].depth)
+    streamed = list(iter_recording(scene, ccm_rig, rng=np.random.default_rng(0), scale=0.125))
+    assert [(f.view, f.frame) for f in streamed] == [(v, i) for v in rec for i in (0, 1)]
+    assert all(np.array_equal(f.rgb, rec[f.view][f.frame].rgb) for f in streamed)
+    only = render_recording(scene, ccm_rig, rng=np.random.default_rng(0), scale=0.125, views=["c4"])
+    assert list(only) == ["c4"] and np.array_equal(only["c4"][1].ir2, rec["c4"][1].ir2)
+    with pytest.raises(ValueError, match="extrinsics"):
+        ViewRenderer(scene, ccm_rig["c4"], rng=rng)
+    with pytest.raises(ValueError, match="water"):
+        random_scene(rng, container=ccm_container(7), filling_type="water", filling_fraction=0.5)
+    with pytest.raises(ValueError, match="'none'"):
+        replace(scene, filling_type="none")
+    assert isinstance(scene.container, BoxContainer)
+
+
+def test_flying_pixels_sit_between_the_two_sides_of_an_edge():
+    from recon.sensor import NoisePool, depth_from_range
+
+    z = np.full((60, 80), 2.0, np.float32)
+    z[:, :40] = 1.0
+    cfg = SensorConfig(flying=1.0, edge_invalid=0.0, dropout=0.0, subpixel=1e-6)
+    d = depth_from_range(z, focal=640.0, config=cfg, pool=NoisePool(np.random.default_rng(0), 10_000))
+    far_edge = d[:, 40].astype(float) / 1000  # the far side's first column
+    assert np.all((far_edge > 1.0) & (far_edge < 2.0))
+    assert far_edge.std() > 0.1  # spread between the two sides, not one value
+    assert np.all(d[:, :40] == 1000) and np.all(d[:, 41:] == 2000)
+    cfg = SensorConfig(flying=0.0, edge_invalid=1.0, dropout=0.0)
+    d = depth_from_range(z, focal=640.0, config=cfg, pool=NoisePool(np.random.default_rng(0), 10_000))
+    assert np.all(d[:, 40] == 0) and np.all(d[:, 39] > 0) and np.all(d[:, 41] > 0)
+
+
+def test_stereo_shadow_left_of_a_foreground_object(ccm_rig):
+    """ir2 sits at +x: it cannot see a band of the background left of a nearer object, of
+    width f B (1/z_near - 1/z_far) pixels."""
+    view = small_view(ccm_rig["c3"], w=320, h=60)
+    cam = view.camera("ir1")
+    z_near, z_far = 0.8, 1.6
+    slab = trimesh.creation.box(extents=(3.0, 3.0, 0.02))
+    slab.apply_translation([1.5, 0, z_near + 0.01])  # covers x >= 0 in the camera frame
+    slab.apply_transform(cam.camera_to_world)
+    near = SceneObject("board", slab, Surface((0.5, 0.5, 0.5), 0.6))
+    scene = plane_scene(cam, z_far, objects=(near,))
+    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0)
+    d = ViewRenderer(scene, view, rng=np.random.default_rng(1), sensor=sensor).render(0).depth
+    edge = int(np.ceil(cam.K[0, 2]))  # first column of the near board (x >= 0)
+    assert np.all(np.abs(d[:, edge + 2:].astype(float) - z_near * 1000) < 10)
+    row_band = [(d[r, :edge] == 0)[::-1].argmin() for r in range(d.shape[0])]  # invalid run
+    baseline = np.linalg.norm(view.camera("ir2").center - cam.center)
+    expected = cam.K[0, 0] * baseline * (1 / z_near - 1 / z_far)
+    assert np.median(row_band) == pytest.approx(expected, abs=1.5)
+
+
+def test_lambert_shading_of_a_plain_wall(ccm_rig):
+    view = small_view(ccm_rig["c1"], w=80, h=60)
+    cam = view.camera("rgb")
+    scene = plane_scene(cam, 1.2)
+    sensor = SensorConfig(rgb_noise=0.0)
+    fr = render_view(scene, view, frame=0, rng=np.random.default_rng(0), sensor=sensor)
+    n = -cam.R[2]  # the wall faces the rgb camera
+    lam = max(0.0, float(n @ scene.light_direction))
+    expected = 255 * (0.7 * (scene.ambient + (1 - scene.ambient) * lam)) ** (1 / 2.2)
+    # The wall is slightly tilted for the rgb imager (it faces ir1): within a level or two.
+    assert np.abs(fr.rgb.reshape(-1, 3).mean(axis=0) - expected).max() < 2.0
+
+
+def test_random_rig_moves_posed_views_a_little(ccm_rig):
+    from recon.scene import random_rig
+
+    rig = random_rig(np.random.default_rng(0), ccm_rig, max_angle_deg=3.0, max_shift=0.05)
+    assert rig.names == ccm_rig.names and not rig["c4"].has_extrinsics
+    for name in ("c1", "c2", "c3"):
+        a, b = ccm_rig[name], rig[name]
+        shift = np.linalg.norm(a.camera("ir1").center - b.camera("ir1").center)
+        assert 0 < shift <= 0.05 * np.sqrt(3) + 1e-9
+        # The device moves rigidly: its imagers keep their baseline.
+        for k in ("ir2", "rgb"):
+            da = np.linalg.norm(a.camera(k).center - a.camera("ir1").center)
+            db = np.linalg.norm(b.camera(k).center - b.camera("ir1").center)
+            assert db == pytest.approx(da, abs=1e-9)
+        dR = a.camera("ir1").R @ b.camera("ir1").R.T
+        assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) <= 3.0 + 1e-6
+
+
+def test_ground_truth_meshes_in_the_world(ccm_rig):
+    rng = np.random.default_rng(5)
+    c = ccm_container(2)
+    scene = random_scene(rng, container=c, filling_type="water", filling_fraction=0.9, n_frames=4)
+    for f in range(4):
+        m = scene.container_mesh(f)
+        assert m.is_volume
+        assert m.volume == pytest.approx(c.solid_mesh().volume, rel=1e-9)
+        fill = scene.filling_mesh(f)
+        assert fill.volume == pytest.approx(0.9 * c.capacity, rel=2e-3)
+        # The liquid's surface stays level: the top of the filling is one horizontal plane.
+        top = fill.vertices[:, 2].max()
+        assert top == pytest.approx(scene.poses[f][2, 3] + c.filling_height(0.9), abs=1e-9)
+    motion = np.linalg.norm(scene.poses[-1][:3, 3] - scene.poses[0][:3, 3])
+    assert 0 < motion <= 0.02 + 1e-9
+    # Every view (c4 posed from the head) sees the container.
+    for view in rig_for_scene(ccm_rig, scene):
+        uv, z = view.camera("rgb").project(scene.container_mesh(0).vertices)
+        assert np.all(z > 0) and view.camera("rgb").in_image(uv).mean() > 0.5
