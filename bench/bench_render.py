@@ -7,18 +7,25 @@ Example::
 
 Prints, per recording, the wall-clock and CPU time of the static layers (room, table, person:
 cast and shaded once per imager) and of the frames (moving parts, compositing, sensor models),
-with the rays cast. The machine's load average is printed too: the development machine has two
-cores shared with other jobs, so wall time there overstates the cost on an idle machine.
+with the rays cast, the share of the frames spent registering depth to the rgb imager
+(``align_depth``, the default ``SensorConfig.depth_registration="rgb"``), and the same views
+rendered with ``depth_registration="ir1"`` (no registration). The machine's load average is
+printed too: the development machine has two cores shared with other jobs, so wall time there
+overstates the cost on an idle machine; CPU time (``time.process_time``, all threads) is the
+steadier measure.
 
 Then renders a wall facing ir1 of the real c1 calibration (a 320x160 centre crop at the real
 focal length) at several distances and prints the measured depth standard deviation and mean
-against ``sqrt(sigma_z^2 + 1/12) mm`` (stereo model plus 1 mm quantisation).
+against ``sqrt(sigma_z^2 + 1/12) mm`` (stereo model plus 1 mm quantisation), in the ir1 frame
+and registered to the rgb imager (there against the exact rgb z of each pixel and
+``sqrt(sigma_z^2 + 2/12) mm``: quantised in ir1, then again in rgb), with the holes.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,19 +51,27 @@ def noise_table(view: View, distances=(0.5, 1.0, 1.5, 2.0, 3.0)) -> None:
     """Depth statistics of a wall facing ir1 at known distances (real focal length)."""
     import trimesh
 
-    intr = {}
-    for k in view.imagers:
+    def crop(k, w, h):
         K = np.array(view.intrinsics[k].K)
-        K[0, 2] -= int(K[0, 2]) - 160
-        K[1, 2] -= int(K[1, 2]) - 80
-        intr[k] = Intrinsics(K=K, width=320, height=160)
-    v = View(name=view.name, intrinsics=intr, extrinsics=view.extrinsics)
-    cam = v.camera("ir1")
+        K[0, 2] -= int(K[0, 2]) - w // 2
+        K[1, 2] -= int(K[1, 2]) - h // 2
+        return Intrinsics(K=K, width=w, height=h)
+
+    # ir crops wider than the rgb one: the rgb crop sees only what ir1 measured.
+    v = View(name=view.name, extrinsics=view.extrinsics,
+             intrinsics={"rgb": crop("rgb", 320, 160), "ir1": crop("ir1", 400, 200),
+                         "ir2": crop("ir2", 400, 200)})
+    cam, rgb = v.camera("ir1"), v.camera("rgb")
     sensor = SensorConfig()
     print(f"\ndepth on a wall facing ir1 (f = {cam.K[0, 0]:.1f} px, B = {sensor.baseline} m, "
-          f"subpixel = {sensor.subpixel} px), 3 frames of 320x160:")
-    print(f"{'z (m)':>6s} {'model sigma (mm)':>17s} {'+quant. (mm)':>13s} {'measured (mm)':>14s} "
-          f"{'ratio':>6s} {'mean - z (mm)':>14s} {'valid':>6s}")
+          f"subpixel = {sensor.subpixel} px), 3 frames; ir1: 400x200 in the ir1 frame, "
+          f"rgb: 320x160 registered to rgb (vs the exact z of each rgb pixel):")
+    print(f"{'z (m)':>6s} {'model sigma (mm)':>17s} | {'ir1: +quant.':>12s} {'measured':>9s} {'ratio':>6s} "
+          f"{'mean - z':>9s} {'valid':>6s} | {'rgb: +2 quant.':>14s} {'measured':>9s} {'ratio':>6s} "
+          f"{'mean err':>9s} {'holes':>6s}")
+    v_, u_ = np.mgrid[0 : rgb.height, 0 : rgb.width]
+    o, dirs = rgb.rays(np.column_stack([u_.ravel(), v_.ravel()]).astype(float))
+    n = cam.R[2]
     for z0 in distances:
         slab = trimesh.creation.box(extents=(8.0, 8.0, 0.02))
         slab.apply_translation([0, 0, z0 + 0.01])
@@ -67,18 +82,31 @@ def noise_table(view: View, distances=(0.5, 1.0, 1.5, 2.0, 3.0)) -> None:
                       objects=(SceneObject("wall", slab, Surface((0.7, 0.7, 0.7), 0.7)),
                                SceneObject("container", c.solid_mesh(), Surface(), role="container")),
                       head_pose=np.eye(4))
-        r = ViewRenderer(scene, v, rng=np.random.default_rng(0), sensor=sensor)
-        d = np.concatenate([r.render(0).depth.ravel() for _ in range(3)]).astype(float)
-        ok = d[d > 0]
         sig = 1000 * depth_noise_std(z0, focal=cam.K[0, 0], baseline=sensor.baseline,
                                      subpixel=sensor.subpixel)
-        model = np.sqrt(sig**2 + 1 / 12)
-        print(f"{z0:6.2f} {sig:17.2f} {model:13.2f} {ok.std():14.2f} {ok.std() / model:6.2f} "
-              f"{ok.mean() - z0 * 1000:14.2f} {ok.size / d.size:6.1%}")
+        row = f"{z0:6.2f} {sig:17.2f} |"
+        for reg in ("ir1", "rgb"):
+            r = ViewRenderer(scene, v, rng=np.random.default_rng(0),
+                             sensor=replace(sensor, depth_registration=reg))
+            d = np.stack([r.render(0).depth for _ in range(3)]).astype(float)
+            if reg == "ir1":
+                ok = d[d > 0]
+                model = np.sqrt(sig**2 + 1 / 12)
+                row += (f" {model:12.2f} {ok.std():9.2f} {ok.std() / model:6.2f} "
+                        f"{ok.mean() - z0 * 1000:9.2f} {ok.size / d.size:6.1%} |")
+            else:
+                # Exact z of each rgb pixel on the wall (the plane z = z0 in ir1's frame).
+                t = (z0 - (o - cam.center) @ n) / (dirs @ n)
+                z_true = (1000 * t * (dirs @ rgb.R[2])).reshape(rgb.height, rgb.width)
+                err = (d - z_true)[d > 0]
+                model = np.sqrt(sig**2 + 2 / 12)
+                row += (f" {model:14.2f} {err.std():9.2f} {err.std() / model:6.2f} {err.mean():9.2f} "
+                        f"{np.mean(d == 0):6.2%}")
+        print(row)
 
 
 def main(recordings: int = 4, frames: int = 10, seed: int = 0, calib: Path = DEFAULT_CALIB,
-         scale: float = 1.0) -> None:
+         scale: float = 1.0, compare_ir1: bool = True) -> None:
     """Render ``recordings`` recordings and print their timings.
 
     Args:
@@ -87,19 +115,31 @@ def main(recordings: int = 4, frames: int = 10, seed: int = 0, calib: Path = DEF
         seed: Random seed.
         calib: Folder with the CCM calibration pickles c1..c4.
         scale: Fraction of 1280x720.
+        compare_ir1: Also render each recording with depth in the ir1 frame (no registration).
     """
     rig0 = Rig({f"c{i}": read_ccm_calibration(calib / f"c{i}_calib.pickle") for i in range(1, 5)})
     rays = {"n": 0}
     cast = render._Geometry.cast
+    align = render.align_depth
+    spent = {"wall": 0.0, "cpu": 0.0}
 
     def counting_cast(self, origins, dirs):
         rays["n"] += len(dirs)
         return cast(self, origins, dirs)
 
+    def timed_align(*args, **kwargs):
+        w, c = time.perf_counter(), time.process_time()
+        out = align(*args, **kwargs)
+        spent["wall"] += time.perf_counter() - w
+        spent["cpu"] += time.process_time() - c
+        return out
+
     render._Geometry.cast = counting_cast
+    render.align_depth = timed_align
     print(f"cores: {os.cpu_count()}, load average before: {os.getloadavg()[0]:.2f}")
-    print(f"{'recording':30s} {'static wall/cpu s':>18s} {'frames wall/cpu s':>18s} "
-          f"{'1 thread wall/cpu s':>20s} {'Mrays':>6s} {'2 threads wall/cpu s':>21s}")
+    print("wall / CPU seconds; 1 thread = static + frames, views one after another")
+    print(f"{'recording':24s} {'static':>13s} {'frames':>13s} {'of which align':>15s} "
+          f"{'1 thread':>13s} {'Mrays':>6s} {'workers=2':>13s} {'1 thread, ir1':>14s}")
     totals = []
     for k in range(recordings):
         cid, filling, frac = CASES[k % len(CASES)]
@@ -107,35 +147,51 @@ def main(recordings: int = 4, frames: int = 10, seed: int = 0, calib: Path = DEF
         scene = random_scene(rng, container=ccm_container(cid), filling_type=filling,
                              filling_fraction=frac, n_frames=frames)
         rig = rig_for_scene(rig0, scene)
+
+        def sequential(sensor: SensorConfig):
+            st_w = st_c = fr_w = fr_c = 0.0
+            shared: dict = {}
+            for view in rig:
+                w0, c0 = time.perf_counter(), time.process_time()
+                r = ViewRenderer(scene, view, rng=np.random.default_rng(seed), scale=scale, sensor=sensor,
+                                 _frames=shared)
+                w1, c1 = time.perf_counter(), time.process_time()
+                for f in range(frames):
+                    r.render(f)
+                w2, c2 = time.perf_counter(), time.process_time()
+                st_w, st_c = st_w + w1 - w0, st_c + c1 - c0
+                fr_w, fr_c = fr_w + w2 - w1, fr_c + c2 - c1
+            return st_w, st_c, fr_w, fr_c
+
         rays["n"] = 0
-        st_w = st_c = fr_w = fr_c = 0.0
-        shared: dict = {}
-        for view in rig:
-            w0, c0 = time.perf_counter(), time.process_time()
-            r = ViewRenderer(scene, view, rng=rng, scale=scale, _frames=shared)
-            w1, c1 = time.perf_counter(), time.process_time()
-            for f in range(frames):
-                r.render(f)
-            w2, c2 = time.perf_counter(), time.process_time()
-            st_w += w1 - w0
-            st_c += c1 - c0
-            fr_w += w2 - w1
-            fr_c += c2 - c1
+        spent["wall"] = spent["cpu"] = 0.0
+        st_w, st_c, fr_w, fr_c = sequential(SensorConfig())
+        al_w, al_c = spent["wall"], spent["cpu"]
         mrays = rays["n"] / 1e6
         w0, c0 = time.perf_counter(), time.process_time()
         render.render_recording(scene, rig0, rng=rng, scale=scale, workers=2)
         par_w, par_c = time.perf_counter() - w0, time.process_time() - c0
+        ir_w = ir_c = float("nan")
+        if compare_ir1:
+            a, b, c, d = sequential(SensorConfig(depth_registration="ir1"))
+            ir_w, ir_c = a + c, b + d
         name = f"{scene.container.name} + {filling}"
-        totals.append((st_w + fr_w, st_c + fr_c, par_w, par_c))
-        print(f"{name:30s} {st_w:8.2f} / {st_c:6.2f}   {fr_w:8.2f} / {fr_c:6.2f}   "
-              f"{st_w + fr_w:9.2f} / {st_c + fr_c:6.2f}   {mrays:6.1f} {par_w:10.2f} / {par_c:6.2f}")
-    w = np.array(totals).reshape(-1, 4)
+        totals.append((st_w + fr_w, st_c + fr_c, par_w, par_c, al_w, al_c, ir_w, ir_c))
+        print(f"{name:24s} {st_w:6.2f}/{st_c:6.2f} {fr_w:6.2f}/{fr_c:6.2f} {al_w:7.2f}/{al_c:6.2f}  "
+              f"{st_w + fr_w:6.2f}/{st_c + fr_c:6.2f} {mrays:6.1f} {par_w:6.2f}/{par_c:6.2f} "
+              f"{ir_w:6.2f}/{ir_c:6.2f}")
+    w = np.array(totals).reshape(-1, 8)
     if len(w):
+        m = w.mean(axis=0)
         print(f"mean per recording ({len(rig0)} views x {frames} frames, scale {scale}): "
-              f"1 thread {w[:, 0].mean():.2f} s wall / {w[:, 1].mean():.2f} s CPU; "
-              f"render_recording(workers=2) {w[:, 2].mean():.2f} s wall / {w[:, 3].mean():.2f} s "
-              f"CPU; load average after: {os.getloadavg()[0]:.2f}")
+              f"1 thread {m[0]:.2f} s wall / {m[1]:.2f} s CPU, of which registering depth to rgb "
+              f"{m[4]:.2f} s wall / {m[5]:.2f} s CPU "
+              f"({1000 * m[5] / (len(rig0) * frames):.1f} ms CPU a frame); "
+              f"render_recording(workers=2) {m[2]:.2f} s wall / {m[3]:.2f} s CPU; "
+              f"with ir1 depth (no registration) {m[6]:.2f} s wall / {m[7]:.2f} s CPU; "
+              f"load average after: {os.getloadavg()[0]:.2f}")
     render._Geometry.cast = cast
+    render.align_depth = align
     noise_table(rig0["c1"])
 
 

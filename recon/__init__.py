@@ -25,7 +25,7 @@ from .scene import (
     rig_for_scene,
     worn_view,
 )
-from .sensor import NoisePool, SensorConfig, depth_from_range, depth_noise_std
+from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range, depth_noise_std
 
 __all__ = [
     "CCM_CONTAINERS",
@@ -44,6 +44,7 @@ __all__ = [
     "Surface",
     "ViewRenderer",
     "ccm_container",
+    "align_depth",
     "depth_from_range",
     "depth_noise_std",
     "frustum_volume",

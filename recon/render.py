@@ -1,10 +1,15 @@
 """Ray-cast rendering of synthetic scenes as a RealSense D435 rig records them (CPU, Open3D).
 
 Per view: RGB from the rgb imager, IR from ir1 and ir2 (ambient light plus the projector's dot
-pattern, which lands on the same world points in both), depth in the ir1 frame pixel-aligned
-with ir1 (see :mod:`recon.sensor`), and exact container masks per imager: the visible one
-(first surface along the pixel's ray is the container or its filling) and the amodal one (the
-ray meets the container at all).
+pattern, which lands on the same world points in both), depth, and exact container masks per
+imager: the visible one (first surface along the pixel's ray is the container or its filling)
+and the amodal one (the ray meets the container at all).
+
+Depth: registered to ``sensor.depth_registration``'s imager. It is measured as the device does,
+by active stereo in the ir1 frame (noise, dropouts, flying pixels, stereo occlusion, glass: see
+:mod:`recon.sensor`); with ``"rgb"`` (the default, as in CCM) it is then aligned to the rgb
+imager (:func:`~recon.sensor.align_depth`): same shape and pixel grid as ``rgb``, z in the rgb
+frame, holes where ir1 could not see what rgb sees.
 
 Speed: the static part (room, table, person) is cast and shaded once per imager; each frame
 re-casts only the pixels that the moving parts (container, filling, hand, arm) may cover,
@@ -34,7 +39,7 @@ import open3d as o3d
 from calib.camera import Camera, Rig, View
 
 from .scene import D435_PROJECTOR_OFFSET, Scene, SceneObject, rig_for_scene
-from .sensor import NoisePool, SensorConfig, depth_from_range, projector_dots
+from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range, projector_dots
 
 __all__ = [
     "RenderedFrame",
@@ -59,8 +64,9 @@ class RenderedFrame:
     rgb : (h, w, 3) uint8
     ir1, ir2 : (h, w) uint8
     depth : (h, w) uint16
-        Millimetres (``SensorConfig.depth_unit``) in the ir1 frame, pixel-aligned with ir1;
-        0 = invalid.
+        Millimetres (``SensorConfig.depth_unit``): z in the frame of, and on the pixel grid of,
+        ``sensor.depth_registration``'s imager (rgb by default: the shape of ``rgb``, like CCM;
+        or ir1); 0 = invalid.
     mask_rgb, mask_ir1, mask_ir2 : (h, w) bool
         Visible container (and its filling): the first surface along the pixel's ray.
     amodal_rgb, amodal_ir1, amodal_ir2 : (h, w) bool
@@ -893,6 +899,9 @@ class ViewRenderer:
             invalid[th[self.pool.uniform(th.size) < cfg.through_dropout]] = True
         depth = depth_from_range(z1.reshape(im1.h, im1.w), focal=float(im1.cam.K[0, 0]), config=cfg,
                                  pool=self.pool, invalid=invalid.reshape(im1.h, im1.w))
+        if cfg.depth_registration == "rgb":
+            depth = align_depth(depth, im1.cam, imc.cam, depth_unit=cfg.depth_unit,
+                                same_surface=cfg.edge_jump)
 
         def finish(img, im, sigma):
             noisy = img.reshape(-1) + self.pool.int_normal(img.size, sigma)

@@ -1,6 +1,7 @@
-"""Sensor models of a RealSense D435-like camera: stereo depth noise, IR dot projector, noise.
+"""Sensor models of a RealSense D435-like camera: stereo depth noise, IR dot projector, noise,
+depth registration.
 
-Depth (active stereo between ir1 and ir2, reported in the ir1 frame):
+Depth (active stereo between ir1 and ir2, measured in the ir1 frame):
 
 - Disparity ``d = f B / z`` (f: ir1 focal length in pixels, B: baseline) is measured with a
   sub-pixel error of standard deviation ``subpixel``; to first order the depth error is
@@ -11,6 +12,13 @@ Depth (active stereo between ir1 and ir2, reported in the ir1 frame):
   (the point is hidden from ir2; decided by the renderer), depth seen through a transparent
   surface (with probability ``through_dropout``).
 - Flying pixels: a pixel on the far side of a depth edge takes an in-between depth (or none).
+- Registration (``SensorConfig.depth_registration``): CCM's depth is aligned to the rgb imager,
+  like librealsense's ``rs2::align(RS2_STREAM_COLOR)``: :func:`align_depth` back-projects each
+  valid ir1 pixel at its (quantised, noisy) depth, projects it into the rgb imager and keeps,
+  per rgb pixel, the nearest surface and on it the point projected closest to the pixel centre
+  (so the noise keeps its ir1 statistics); rgb pixels nothing lands on (the occlusion shadow
+  beside a nearer object, which ir1 cannot see) report 0. The result is z in the rgb frame,
+  re-quantised to 1 mm.
 
 Noise is drawn from a :class:`NoisePool`: one block of random numbers per recording read at
 random offsets, so that a frame's noise costs a slice, not a fresh draw. Each frame's noise is
@@ -21,11 +29,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Literal
 
 import numpy as np
 
+from calib.camera import Camera
+
 __all__ = [
     "SensorConfig",
+    "align_depth",
     "NoisePool",
     "depth_noise_std",
     "depth_from_range",
@@ -73,6 +85,8 @@ class SensorConfig:
     """Irradiance of a projector dot at 1 m on a surface facing it, relative to full scale."""
     ir_ambient: float = 0.75
     """Ambient IR illumination relative to full scale."""
+    depth_registration: Literal["rgb", "ir1"] = "rgb"
+    """Imager whose pixel grid the depth is on (CCM depth is aligned to the colour imager)."""
 
     def __post_init__(self) -> None:
         for name in ("baseline", "subpixel", "depth_unit", "min_depth", "max_depth"):
@@ -83,6 +97,9 @@ class SensorConfig:
                 raise ValueError(f"SensorConfig.{name} must be a probability, got {getattr(self, name)}")
         if self.flying + self.edge_invalid > 1:
             raise ValueError("SensorConfig.flying + edge_invalid must not exceed 1")
+        if self.depth_registration not in ("rgb", "ir1"):
+            raise ValueError(f"SensorConfig.depth_registration must be 'rgb' or 'ir1', "
+                             f"got {self.depth_registration!r}")
 
 
 def depth_noise_std(z: np.ndarray | float, *, focal: float, baseline: float, subpixel: float):
@@ -209,6 +226,207 @@ def depth_from_range(
         counts = np.rint(fb / disparity / np.float32(config.depth_unit))
     counts = np.where(ok, np.clip(counts, 1, 65535), 0)
     return counts.astype(np.uint16).reshape(h, w)
+
+
+_ALIGN_RAYS: dict = {}
+
+
+def _aligned_rays(src: Camera, dst: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Per ``src`` pixel (row-major), the ``dst``-frame point at src depth z is ``z * a + b``.
+
+    Returns ``a`` (3, h * w) float32 (the pixel's ray scaled to unit src z, rotated into dst's
+    frame) and ``b`` (3,) float32 (src's centre in dst's frame). Cached: the calibrations repeat
+    from recording to recording.
+    """
+    R = dst.R @ src.R.T
+    b = dst.R @ src.center + dst.t
+    key = (src.K.tobytes(), src.dist.tobytes(), src.width, src.height, R.tobytes(), b.tobytes())
+    hit = _ALIGN_RAYS.get(key)
+    if hit is not None:
+        return hit
+    if src.intrinsics.has_distortion:
+        v, u = np.mgrid[0 : src.height, 0 : src.width]
+        xy = src.intrinsics.pixels_to_normalised(np.column_stack([u.ravel(), v.ravel()]))
+        a = np.ascontiguousarray(R[:, :2] @ xy.T + R[:, 2:3], dtype=np.float32)
+    else:  # x depends on the column and y on the row (plus skew): sums of broadcast vectors
+        K = src.K
+        yr = (np.arange(src.height) - K[1, 2]) / K[1, 1]
+        xc = (np.arange(src.width) - K[0, 2]) / K[0, 0]
+        xr = -K[0, 1] / K[0, 0] * yr  # skew's share of x, per row
+        a = np.empty((3, src.height, src.width), np.float32)
+        for k in range(3):
+            a[k] = (R[k, 0] * xc)[None, :].astype(np.float32)
+            a[k] += (R[k, 0] * xr + R[k, 1] * yr + R[k, 2])[:, None].astype(np.float32)
+        a = a.reshape(3, -1)
+    out = (a, b.astype(np.float32))
+    if len(_ALIGN_RAYS) >= 8:
+        _ALIGN_RAYS.clear()
+    _ALIGN_RAYS[key] = out
+    return out
+
+
+def align_depth(depth: np.ndarray, src: Camera, dst: Camera, *, depth_unit: float = 0.001,
+                same_surface: float = 0.04) -> np.ndarray:
+    """Register a depth image to another imager's pixel grid (librealsense's ``rs2::align``).
+
+    Each valid ``src`` pixel is back-projected at its depth (pixel centre, ``src`` intrinsics),
+    moved into ``dst``'s frame and projected. Every ``dst`` pixel takes the nearest surface among
+    the points whose projection lies within one pixel of its centre in both directions (the
+    points of the 2 x 2 cells around it): those within ``same_surface`` (relative) of the nearest
+    point's depth are one surface, and of them the point projected closest to the pixel centre
+    gives its depth. So a nearer object hides what lies behind it, the ``dst`` pixels no point
+    reaches stay invalid (occlusion shadows, beyond ``src``'s field of view), and on one surface
+    each pixel gets one point's depth: the noise keeps the ``src`` statistics (a plain minimum
+    over overlapping footprints would bias it towards the camera and shrink it). As long as
+    neighbouring ``src`` pixels land less than 2 ``dst`` pixels apart (D435 ir1 to rgb: 1.44) the
+    2 x 2 cells always hold a point of a continuous surface: no pinholes.
+
+    Two differences from librealsense's ``align``: it writes the minimum depth over overlapping
+    footprints of 2-3 pixels (biased towards the camera, see above), and it writes the source
+    imager's z unchanged; here z is recomputed in ``dst``'s frame (on the real CCM calibrations,
+    with rgb rotated 0.5-0.7 degrees from ir1, the two differ by up to 4-10 mm at 1 m at the
+    corners of the rgb image).
+
+    Parameters
+    ----------
+    depth : (h, w) uint16
+        Depth of ``src`` (z in its frame) in units of ``depth_unit``; 0 = invalid.
+    src, dst : Camera
+        The imager the depth was measured by and the one to register to (e.g. ir1 and rgb).
+    depth_unit : float
+        m per count, in and out.
+    same_surface : float
+        Relative depth difference within which two points count as one surface.
+
+    Returns
+    -------
+    aligned : (dst.height, dst.width) uint16
+        z in ``dst``'s frame, re-quantised to ``depth_unit``; 0 = invalid.
+    """
+    depth = np.asarray(depth)
+    if depth.shape != (src.height, src.width):
+        raise ValueError(f"depth of shape {depth.shape} does not match the {src.width}x{src.height} "
+                         f"source imager")
+    import cv2
+
+    a, b = _aligned_rays(src, dst)
+    flat = depth.reshape(-1)
+    w, h = dst.width, dst.height
+    # A point projected at (u, v) lies within one pixel (in x and in y) of the centres of pixels
+    # floor(u) and floor(u) + 1 (centres at integer coordinates), likewise in v: it goes to
+    # cell (floor u, floor v). Cells span -2..w and -2..h: -1 holds points that reach pixel 0,
+    # -2 and w (h) are bins for everything outside. Flat, row-major, rows of W cells.
+    W = w + 3
+    # Z-buffer per cell on one int64 key: the depth's float32 bits (positive floats order like
+    # their bits) above the point's offset in its cell, u - floor(u) and v - floor(v) in 1/256
+    # pixel (two points share a cell only where one hides the other).
+    keys = np.full((h + 3) * W, _EMPTY_CELL, np.int64)
+    step = _ALIGN_BLOCK  # blocks that stay in cache (whole-image temporaries do not)
+    for s0 in range(0, flat.size, step):
+        sl = slice(s0, s0 + step)
+        cell, key = _project_to_cells(flat[sl], a[:, sl], b, dst, depth_unit, W)
+        np.minimum.at(keys, cell, key)
+
+    # Pixel (x, y) is cell (x + 2, y + 2); its candidates are that cell and the ones to its
+    # left, above and above-left (flat offsets 0, 1, W, W + 1), whose points lie at
+    # (du - ox, dv - oy) from its centre. Output rows of W: the last 3 columns are discarded.
+    out = np.empty(h * W, np.float32)
+    rows = max(1, step // W)
+    m = rows * W
+    best_d, zmin, d, e = (np.empty(m, np.float32) for _ in range(4))
+    take, closer = np.empty(m, bool), np.empty(m, bool)
+    full = np.float32(256)
+    grow = np.float32(1 + same_surface)
+    for r0 in range(0, h, rows):
+        n = (min(r0 + rows, h) - r0) * W
+        k0 = r0 * W + W + 1  # the first candidate cell (above-left of the block's first pixel)
+        kb = keys[k0 : k0 + n + W + 1]
+        zr = (kb >> 32).astype(np.int32).view(np.float32)
+        ur = ((kb >> 8) & 255).astype(np.float32)  # in 1/256 pixel, from the bin's corner
+        vr = (kb & 255).astype(np.float32)
+        ur += np.float32(0.5)
+        vr += np.float32(0.5)
+        cands = []
+        for oy in (0, 1):
+            for ox in (0, 1):
+                c0 = W + 1 - ox - oy * W
+                cands.append((zr[c0 : c0 + n], ur[c0 : c0 + n], vr[c0 : c0 + n], ox, oy))
+        best_z = out[r0 * W : r0 * W + n]
+        bd, zm, dd, ee, tk, cl = best_d[:n], zmin[:n], d[:n], e[:n], take[:n], closer[:n]
+        np.minimum(cands[0][0], cands[1][0], out=zm)
+        np.minimum(zm, cands[2][0], out=zm)
+        np.minimum(zm, cands[3][0], out=zm)
+        zm *= grow  # the farthest depth of the nearest surface
+        best_z.fill(np.inf)
+        bd.fill(np.inf)
+        for zk, uk, vk, ox, oy in cands:
+            if ox:
+                np.subtract(uk, full, out=ee)
+                np.multiply(ee, ee, out=dd)
+            else:
+                np.multiply(uk, uk, out=dd)
+            if oy:
+                np.subtract(vk, full, out=ee)
+                np.multiply(ee, ee, out=ee)
+            else:
+                np.multiply(vk, vk, out=ee)
+            dd += ee
+            np.less_equal(zk, zm, out=tk)
+            np.less(dd, bd, out=cl)
+            tk &= cl
+            # OpenCV's masked copy is SIMD; numpy's (copyto, where, putmask) branches per element.
+            m8 = tk.view(np.uint8)
+            cv2.copyTo(zk, m8, best_z)
+            cv2.copyTo(dd, m8, bd)
+    out *= np.float32(1 / depth_unit)
+    np.rint(out, out=out)
+    out[~(out <= 65535)] = 0  # inf: nothing landed
+    np.maximum(out, 1, where=out > 0, out=out)  # 1 count is the least valid depth
+    return out.reshape(h, W)[:, :w].astype(np.uint16)
+
+
+_ALIGN_BLOCK = 1 << 15  # points per block of align_depth: its temporaries fit a 2 MB cache
+_EMPTY_CELL = (int(np.float32(np.inf).view(np.int32)) << 32) | 0xFFFF  # depth inf
+
+
+def _project_to_cells(counts, a, b, dst: Camera, depth_unit: float, W: int):
+    """Flat cells and z-buffer keys of source pixels (see :func:`align_depth`); invalid pixels
+    (0, or behind ``dst``) get depth inf."""
+    z = counts.astype(np.float32) * np.float32(depth_unit)
+    Z = z * a[2] + b[2]
+    Z[(counts == 0) | ~(Z > 1e-6)] = np.inf
+    inv = np.float32(1) / Z
+    x = (z * a[0] + b[0]) * inv
+    y = (z * a[1] + b[1]) * inv
+    w, h = dst.width, dst.height
+    if dst.intrinsics.has_distortion:
+        uv = dst.intrinsics.normalised_to_pixels(np.column_stack([x, y]))
+        u, v = uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32)
+    else:
+        K = dst.K
+        u = np.float32(K[0, 0]) * x + np.float32(K[0, 2])
+        if K[0, 1] != 0:
+            u += np.float32(K[0, 1]) * y
+        v = np.float32(K[1, 1]) * y + np.float32(K[1, 2])
+    fu = np.floor(u)
+    fv = np.floor(v)
+    u -= fu
+    v -= fv
+    u *= np.float32(256)
+    v *= np.float32(256)
+    sub = u.astype(np.int32)
+    sub <<= 8
+    sub |= v.astype(np.int32)
+    key = Z.view(np.int32).astype(np.int64)
+    key <<= 32
+    key |= sub
+    np.clip(fu, -2, w, out=fu)
+    np.clip(fv, -2, h, out=fv)
+    fv += 2
+    fv *= np.float32(W)
+    fv += fu
+    fv += 2
+    return fv.astype(np.intp), key
 
 
 @lru_cache(maxsize=1)

@@ -1,4 +1,5 @@
-"""Rendering: masks against projected ground truth, the depth noise model, stereo, glass."""
+"""Rendering: masks against projected ground truth, the depth noise model, stereo, glass, depth
+registered to the rgb imager."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ from calib import Intrinsics, Rig, View, look_at, read_ccm_calibration
 from recon.containers import BoxContainer, ccm_container
 from recon.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
 from recon.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
-from recon.sensor import SensorConfig, depth_noise_std
+from recon.sensor import SensorConfig, align_depth, depth_noise_std
+
+IR1 = SensorConfig(depth_registration="ir1")
 
 
 @pytest.fixture(scope="module")
@@ -171,7 +174,7 @@ def small_view(view: View, w: int = 320, h: int = 160) -> View:
 def test_depth_noise_follows_the_stereo_model(ccm_rig, z0):
     view = small_view(ccm_rig["c1"])
     cam = view.camera("ir1")
-    sensor = SensorConfig()
+    sensor = IR1
     scene = plane_scene(cam, z0)
     r = ViewRenderer(scene, view, rng=np.random.default_rng(0), sensor=sensor)
     d = np.concatenate([r.render(0).depth.ravel() for _ in range(3)]).astype(np.float64)
@@ -222,7 +225,7 @@ def test_glass_is_seen_through_except_at_its_rim(ccm_rig):
                   head_pose=device)
     posed = worn_view(base, scene)
     view = crop_view(posed, container_boxes(posed, scene, 0, margin=15))
-    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
+    sensor = replace(IR1, flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
     fr = ViewRenderer(scene, view, rng=np.random.default_rng(3), sensor=sensor).render(0)
     cam = view.camera("ir1")
     depth = fr.depth.astype(float) / 1000
@@ -280,6 +283,7 @@ def test_render_recording_outputs(ccm_rig):
         assert isinstance(f, RenderedFrame)
         assert f.rgb.shape == (90, 160, 3) and f.rgb.dtype == np.uint8
         assert f.ir1.shape == f.ir2.shape == f.depth.shape == (90, 160)
+        assert f.depth.max() > 0
         assert f.depth.dtype == np.uint16 and f.ir1.dtype == np.uint8
         assert f.mask_ir1.dtype == bool and f.amodal_ir1.sum() >= f.mask_ir1.sum() > 0
     # Reproducible, whatever the threads, the iteration or the views chosen.
@@ -326,7 +330,7 @@ def test_stereo_shadow_left_of_a_foreground_object(ccm_rig):
     slab.apply_transform(cam.camera_to_world)
     near = SceneObject("board", slab, Surface((0.5, 0.5, 0.5), 0.6))
     scene = plane_scene(cam, z_far, objects=(near,))
-    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0)
+    sensor = replace(IR1, flying=0.0, edge_invalid=0.0, dropout=0.0)
     d = ViewRenderer(scene, view, rng=np.random.default_rng(1), sensor=sensor).render(0).depth
     edge = int(np.ceil(cam.K[0, 2]))  # first column of the near board (x >= 0)
     assert np.all(np.abs(d[:, edge + 2:].astype(float) - z_near * 1000) < 10)
@@ -386,3 +390,188 @@ def test_ground_truth_meshes_in_the_world(ccm_rig):
     for view in rig_for_scene(ccm_rig, scene):
         uv, z = view.camera("rgb").project(scene.container_mesh(0).vertices)
         assert np.all(z > 0) and view.camera("rgb").in_image(uv).mean() > 0.5
+
+
+# -- depth registered to the rgb imager (CCM's depth is aligned to colour) -----------------------
+
+
+def exact_depth(cam, meshes) -> np.ndarray:
+    """z in ``cam``'s frame of the first surface along every pixel centre's ray (inf: none),
+    cast with a ray-casting scene of its own."""
+    import open3d as o3d
+
+    rc = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        rc.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                         o3d.core.Tensor(np.asarray(m.faces, np.uint32)))
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    o, d = cam.rays(np.column_stack([u.ravel(), v.ravel()]).astype(float))
+    t = rc.cast_rays(o3d.core.Tensor(np.hstack([o, d]).astype(np.float32)))["t_hit"].numpy()
+    return (t * (d @ cam.R[2])).reshape(cam.height, cam.width)
+
+
+def centre_crops(view: View, sizes: dict[str, tuple[int, int]]) -> View:
+    boxes = {}
+    for k, (w, h) in sizes.items():
+        K = view.intrinsics[k].K
+        boxes[k] = (int(K[0, 2]) - w // 2, int(K[1, 2]) - h // 2, w, h)
+    return crop_view(view, boxes)
+
+
+def test_align_depth_of_a_zoom_takes_the_nearest_point(ccm_rig):
+    """dst = src zoomed 1.5 times about the same centre: src pixel i lands at 1.5 i + 0.3, and a
+    dst pixel takes the depth of the nearest of them (ties impossible), or on a hole the depth
+    of another within 1 pixel (in x and y), or none."""
+    src = small_view(ccm_rig["c2"], w=200, h=120).camera("ir1")
+    K = np.array(src.K)
+    K[:2] *= 1.5
+    K[:2, 2] += 0.3
+    dst = src.with_intrinsics(Intrinsics(K=K, width=300, height=180))
+    v, u = np.mgrid[0:120, 0:200]
+    depth = np.rint(1500 + 400 * np.sin(u / 23.0) * np.cos(v / 17.0)).astype(np.uint16)  # < 2 % steps
+    rows = np.rint((np.arange(180) - 0.3) / 1.5).astype(int)[:, None]
+    cols = np.rint((np.arange(300) - 0.3) / 1.5).astype(int)[None, :]
+    assert np.array_equal(align_depth(depth, src, dst), depth[rows, cols])
+
+    depth[np.random.default_rng(0).random(depth.shape) < 0.2] = 0
+    out = align_depth(depth, src, dst)
+    nearest = depth[rows, cols]
+    assert np.array_equal(out[nearest > 0], nearest[nearest > 0])
+    for yy in range(0, 180, 7):
+        for xx in range(300):
+            i = [k for k in range(200) if abs(1.5 * k + 0.3 - xx) < 1]
+            j = [k for k in range(120) if abs(1.5 * k + 0.3 - yy) < 1]
+            near = depth[np.ix_(j, i)]
+            if out[yy, xx] == 0:
+                assert not np.any(near)
+            else:
+                assert out[yy, xx] in near
+    with pytest.raises(ValueError, match="does not match"):
+        align_depth(depth[:, :-1], src, dst)
+    with pytest.raises(ValueError, match="depth_registration"):
+        SensorConfig(depth_registration="ir2")
+
+
+def test_rgb_registered_depth_is_the_rgb_imagers_geometry(ccm_rig):
+    """A box in front of a wall: the depth is on the rgb grid (its valid near pixels are the rgb
+    container mask), back-projects with the rgb camera onto the true surfaces within the stereo
+    noise, and has holes only in the occlusion shadow, left of the box (rgb sits left of ir1)."""
+    base = ccm_rig["c1"]
+    view = centre_crops(base, {"rgb": (360, 300), "ir1": (400, 320), "ir2": (400, 320)})
+    cam, rgb = view.camera("ir1"), view.camera("rgb")
+    z_wall, z_box = 1.0, 0.6
+    box = ccm_container(8)  # biscuit box, opaque
+    # Upright, its middle on ir1's axis at z_box, its wide side facing the camera.
+    x = cam.R[0] * [1, 1, 0]
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross([0, 0, 1], x), [0, 0, 1]])
+    t = cam.center + z_box * cam.R[2] - [0, 0, box.height / 2]
+    scene = plane_scene(cam, z_wall, container_pose=pose_matrix(R, t))
+    fr = ViewRenderer(scene, view, rng=np.random.default_rng(5)).render(0)
+    assert fr.depth.shape == fr.rgb.shape[:2] == (300, 360) and fr.depth.dtype == np.uint16
+    depth = fr.depth.astype(float) / 1000
+    valid = depth > 0
+    z_true = exact_depth(rgb, [scene.objects[0].mesh, scene.container_mesh(0)])
+    assert np.all(np.isfinite(z_true))
+    wall_true = z_true > 0.8
+
+    # The box's valid depth pixels are the rgb mask (in ir1, with f = 640 px instead of 920, the
+    # box is 30 % smaller and elsewhere); the rest is the box's outline (flying pixels).
+    assert fr.mask_rgb.sum() > 20_000
+    near = valid & (depth < 0.8)
+    assert iou(near, fr.mask_rgb) >= 0.9
+    assert iou(near, ~wall_true) >= 0.9
+
+    # Back-projected with the rgb camera, the points lie on the true surfaces, within the noise,
+    # away from the box's outline (where a pixel may take the other side's depth).
+    edge = cv2.dilate(wall_true.astype(np.uint8), np.ones((5, 5), np.uint8)) != cv2.erode(
+        wall_true.astype(np.uint8), np.ones((5, 5), np.uint8))
+    sensor = SensorConfig()
+    sigma = depth_noise_std(z_true, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel)
+    ok = valid & ~edge
+    err = depth[ok] - z_true[ok]
+    assert ok.sum() > 0.8 * ok.size
+    assert np.mean(np.abs(err) < 4 * sigma[ok] + 0.001) > 0.995
+    for part in (wall_true, ~wall_true):
+        e = depth[ok & part] - z_true[ok & part]
+        assert abs(e.mean()) < 0.0005
+    v, u = np.nonzero(ok & wall_true)
+    pts = rgb.back_project(np.column_stack([u, v]).astype(float), depth[v, u])
+    off_wall = (pts - cam.center) @ cam.R[2] - z_wall  # the wall is z = z_wall in ir1's frame
+    assert np.quantile(np.abs(off_wall), 0.99) < 4 * depth_noise_std(
+        z_wall, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel) + 0.001
+
+    # Holes on the wall: ir1 cannot see a band left of the box (rgb sees it), nor ir2 a band
+    # left of it in ir1 (stereo occlusion), which lands left of the box in rgb too.
+    holes = ~valid & wall_true
+    cols = np.flatnonzero(fr.mask_rgb.any(axis=0))
+    left, right = cols[0], cols[-1]
+    rows = np.flatnonzero(fr.mask_rgb.any(axis=1))
+    band = holes[rows[5] : rows[-5]]
+    b_rgb = (rgb.R @ cam.center + rgb.t)[0]  # ir1 in the rgb frame: +15 mm along x
+    b_ir = np.linalg.norm(view.camera("ir2").center - cam.center)
+    width = rgb.K[0, 0] * b_rgb * (1 / z_box - 1 / z_wall) + rgb.K[0, 0] / cam.K[0, 0] * (
+        cam.K[0, 0] * b_ir * (1 / z_box - 1 / z_wall))
+    assert band[:, left - int(width) + 3 : left - 1].mean() > 0.97
+    assert band[:, : left - int(width) - 4].mean() < 0.02
+    assert band[:, right + 2 :].mean() < 0.02
+    assert holes[:, right + 2 :].mean() < 0.02
+
+
+def test_rgb_registration_shadow_is_the_rgb_ir1_parallax(ccm_rig):
+    """Without stereo occlusion, the only holes beside a nearer board are what rgb sees and ir1
+    does not: a band left of it, f_rgb b (1/z_near - 1/z_far) pixels wide (b: ir1's offset from
+    rgb), less what the resampling fills at its two ends."""
+    view = centre_crops(ccm_rig["c3"], {"rgb": (300, 60), "ir1": (400, 100), "ir2": (400, 100)})
+    cam, rgb = view.camera("ir1"), view.camera("rgb")
+    z_near, z_far = 0.8, 1.6
+    slab = trimesh.creation.box(extents=(3.0, 3.0, 0.02))
+    slab.apply_translation([1.5, 0, z_near + 0.01])  # covers x >= 0 in ir1's frame
+    slab.apply_transform(cam.camera_to_world)
+    scene = plane_scene(cam, z_far, objects=(SceneObject("board", slab, Surface((0.5, 0.5, 0.5), 0.6)),))
+    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
+    d = ViewRenderer(scene, view, rng=np.random.default_rng(1), sensor=sensor).render(0).depth
+    z_true = exact_depth(rgb, [scene.objects[0].mesh, slab])
+    board = z_true < 1.0
+    first = board.argmax(axis=1)  # the board's first column in each rgb row
+    assert np.all(board[np.arange(len(first)), first]) and np.all(first > 40)
+    inner = cv2.erode(board.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert np.all(np.abs(d[inner].astype(float) - 1000 * z_true[inner]) < 10)
+    # The last wall point ir1 sees and the first board point land a mean sample spacing s
+    # (f_rgb / f_ir1 = 1.44 px) beyond the band's ends, and each fills the pixels within 1 px.
+    b = (rgb.R @ cam.center + rgb.t)[0]
+    gap = rgb.K[0, 0] * b * (1 / z_near - 1 / z_far)
+    s = rgb.K[0, 0] / cam.K[0, 0]
+    assert gap > 8
+    start = (np.abs(d.astype(float) - 800) < 20).argmax(axis=1)  # the board's first depth column
+    assert np.all(np.abs(start - first) <= 1)
+    band = np.array([(d[r, : start[r]] == 0)[::-1].argmin() for r in range(d.shape[0])])
+    assert np.median(band) == pytest.approx(gap + s - 2, abs=1.0)
+    # Elsewhere the wall has no holes at all (no pinholes from the resampling), and none right
+    # of the board's edge.
+    far_left = np.concatenate([d[r, : max(start[r] - int(gap) - 3, 0)] for r in range(d.shape[0])])
+    assert far_left.size > 5000 and np.all(far_left > 0)
+    assert np.all(d[board] > 0)
+
+
+@pytest.mark.parametrize("dropout", [0.0, SensorConfig.dropout])
+def test_rgb_registered_wall_keeps_the_stereo_noise_and_has_no_pinholes(ccm_rig, dropout):
+    view = centre_crops(ccm_rig["c1"], {"rgb": (320, 160), "ir1": (400, 200), "ir2": (400, 200)})
+    cam, rgb = view.camera("ir1"), view.camera("rgb")
+    z0 = 1.0
+    scene = plane_scene(cam, z0)
+    sensor = SensorConfig(dropout=dropout)
+    r = ViewRenderer(scene, view, rng=np.random.default_rng(0), sensor=sensor)
+    z_true = 1000 * exact_depth(rgb, [scene.objects[0].mesh])
+    frames = [r.render(0).depth.astype(float) for _ in range(3)]
+    holes = np.mean([np.mean(f == 0) for f in frames])
+    if dropout == 0:
+        assert holes == 0
+        return
+    assert holes < 0.02
+    assert holes < dropout * 1.5  # a dropped ir1 pixel's rgb pixels mostly find a neighbour
+    err = np.concatenate([(f - z_true)[f > 0] for f in frames])
+    sigma = 1000 * depth_noise_std(z0, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel)
+    expected = np.sqrt(sigma**2 + 2 / 12)  # 1 mm quantisation in ir1, again in rgb
+    assert err.std() == pytest.approx(expected, rel=0.1), (err.std(), expected)
+    assert abs(err.mean()) < 0.1  # no pull towards the camera (a minimum over footprints has it)
