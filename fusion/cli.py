@@ -9,6 +9,7 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from .audio_commands import AudioEval, AudioPredict, AudioTrain
 from .ccm import STREAMS, Recording, RecordingError, list_recordings
 
 __all__ = ["Info", "Synth", "Demo", "main", "describe_recording"]
@@ -113,16 +114,49 @@ class Info:
 
 @dataclass(frozen=True)
 class Demo:
-    """Run the demo on the sample in assets/ (for now: describe it)."""
+    """Run the demo on the sample in assets/: describe it, then predict filling type and level
+    from its audio with the shipped model and compare with its annotation."""
 
     root: Path = ASSETS / "sample"
     """Sample CCM root."""
+    model: Path = ASSETS / "audio_model"
+    """Audio model folder."""
 
     def run(self) -> int:
+        import csv
+        import tempfile
+
+        from .ccm import read_annotations
+        from .mass import FILLING_LEVELS, FILLING_TYPES
+
         if not self.root.is_dir():
             print(f"error: demo sample not found at {self.root}", file=sys.stderr)
             return 2
-        return Info(root=self.root).run()
+        code = Info(root=self.root).run()
+        if code:
+            return code
+        print(f"\nfilling type and level from the sound ({self.model}):")
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "predictions.csv"
+            code = AudioPredict(root=self.root, model=self.model, out=out, progress=False).run()
+            if code:
+                return code
+            with open(out, newline="") as f:
+                predictions = list(csv.DictReader(f))
+        truth = read_annotations(self.root / "annotation.csv")
+        print(f"{'recording':>9}  {'type (annotated)':<22}{'level (annotated)':<24}")
+        hits = 0
+        for row in predictions:
+            rid = row["Configuration ID"]
+            gt = truth[str(int(rid))]
+            t_est, l_est = int(row["Filling type"]), int(row["Filling level"])
+            t_gt, l_gt = int(gt["filling type"]), int(gt["filling level"])
+            hits += (t_est == t_gt) + (l_est == l_gt)
+            print(f"{rid:>9}  {FILLING_TYPES[t_est] + ' (' + FILLING_TYPES[t_gt] + ')':<22}"
+                  f"{FILLING_LEVELS[l_est] + ' (' + FILLING_LEVELS[l_gt] + ')':<24}")
+        print(f"{hits} of {2 * len(predictions)} labels right on this {len(predictions)}-recording sample "
+              "(too few to measure accuracy: see the README's benchmark tables)")
+        return 0
 
 
 @dataclass(frozen=True)
@@ -164,9 +198,26 @@ class Synth:
         return 0
 
 
+@dataclass(frozen=True)
+class AudioCommands:
+    """Filling type and level from the sound: train, cross-validate, predict."""
+
+    command: tyro.conf.OmitSubcommandPrefixes[
+        Union[
+            Annotated[AudioTrain, tyro.conf.subcommand("train")],
+            Annotated[AudioEval, tyro.conf.subcommand("eval")],
+            Annotated[AudioPredict, tyro.conf.subcommand("predict")],
+        ]
+    ]
+
+    def run(self) -> int:
+        return self.command.run()
+
+
 Command = Union[
     Annotated[Info, tyro.conf.subcommand("info")],
     Annotated[Synth, tyro.conf.subcommand("synth")],
+    Annotated[AudioCommands, tyro.conf.subcommand("audio")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
 

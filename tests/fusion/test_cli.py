@@ -9,7 +9,7 @@ from .realsample import build_real_ccm_root
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "fusion.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
-    for cmd in ("info", "demo"):
+    for cmd in ("info", "synth", "audio", "demo"):
         assert cmd in out.stdout
 
 
@@ -31,3 +31,18 @@ def test_info_reports_the_real_recording(shared_data, tmp_path, capsys):
 def test_info_on_a_bad_root(tmp_path, capsys):
     assert main(["info", str(tmp_path / "missing")]) == 2
     assert "root folder not found" in capsys.readouterr().err
+
+
+def test_audio_subcommands_are_wired():
+    out = subprocess.run([sys.executable, "-m", "fusion.cli", "audio", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for cmd in ("train", "eval", "predict"):
+        assert cmd in out.stdout
+
+
+def test_demo_predicts_the_sample(capsys):
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    assert "CCM 2021 layout, 3 recording(s)" in out
+    assert "wrote" in out and "3 prediction(s)" in out
+    assert "labels right on this 3-recording sample" in out
