@@ -25,7 +25,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Annotated, Callable, Literal, Union
 
 import numpy as np
 import tyro
@@ -34,6 +34,8 @@ __all__ = [
     "AudioTrain",
     "AudioEval",
     "AudioPredict",
+    "AudioCommands",
+    "main",
     "AudioSource",
     "SourceError",
     "open_audio_source",
@@ -432,20 +434,24 @@ class AudioPredict:
         return 0
 
 
+@dataclass(frozen=True)
+class AudioCommands:
+    """Filling type and level from audio or VGGish embeddings: train, eval (cross-validation), predict."""
+
+    cmd: tyro.conf.OmitSubcommandPrefixes[tyro.conf.OmitArgPrefixes[Union[
+        Annotated[AudioTrain, tyro.conf.subcommand("train")],
+        Annotated[AudioEval, tyro.conf.subcommand("eval")],
+        Annotated[AudioPredict, tyro.conf.subcommand("predict")],
+    ]]]
+    """The audio subcommand."""
+
+    def run(self) -> int:
+        return self.cmd.run()
+
+
 def main(args: list[str] | None = None) -> int:
     """``python -m fusion.audio_commands train|eval|predict ...`` (the same as ``fillmass audio ...``)."""
-    from typing import Annotated, Union
-
-    cmd = tyro.cli(
-        Union[
-            Annotated[AudioTrain, tyro.conf.subcommand("train")],
-            Annotated[AudioEval, tyro.conf.subcommand("eval")],
-            Annotated[AudioPredict, tyro.conf.subcommand("predict")],
-        ],
-        args=args,
-        prog="python -m fusion.audio_commands",
-    )
-    return cmd.run()
+    return tyro.cli(AudioCommands, args=args, prog="python -m fusion.audio_commands").run()
 
 
 if __name__ == "__main__":

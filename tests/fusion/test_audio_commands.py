@@ -13,6 +13,7 @@ from audio.classifiers import JOINT_CLASSES
 from audio.io import Audio, write_audio
 from fusion.audio_commands import (
     PREDICTION_COLUMNS,
+    AudioCommands,
     AudioEval,
     AudioPredict,
     AudioTrain,
@@ -112,6 +113,9 @@ def test_cli_parsing(npy_root, tmp_path):
     assert cmd.model == Path("m") and cmd.out == Path("x.csv")
     with pytest.raises(SystemExit):
         tyro.cli(AudioEval, args=[str(npy_root), "--consistency", "maybe"])
+    # the group the lead wires as `fillmass audio ...`
+    group = tyro.cli(AudioCommands, args=["predict", str(npy_root), "--model", "m"])
+    assert isinstance(group.cmd, AudioPredict) and group.cmd.model == Path("m")
 
 
 def test_bad_inputs_are_clear_errors(tmp_path, npy_root, capsys):
@@ -149,11 +153,14 @@ def test_ccm_root_train_and_predict(tmp_path, capsys):
         rows.append({"id": i, "container id": 1 + i % 4, "filling type": t, "filling level": lv})
     write_audio(root / "audio" / "000008.wav", Audio(np.zeros((44100, 2), np.float32), 44100))  # silent
     rows.append({"id": 8, "container id": 1, "filling type": 0, "filling level": 0})
+    write_audio(root / "audio" / "000009.wav", tone_clip(440.0, 0.1, rng))  # too short
+    rows.append({"id": 9, "container id": 2, "filling type": 0, "filling level": 0})
     write_annotations(root / "annotation.csv", rows)
     model = tmp_path / "model"
     assert AudioTrain(root, out=model, models=("rf",), grid=(10,), threads=1, progress=False).run() == 0
     err = capsys.readouterr().err
     assert "000008" in err and "silent" in err  # reported, skipped
+    assert "000009" in err and "shorter than 0.2 s" in err
     out = tmp_path / "pred.csv"
     assert AudioPredict(root, model=model, out=out, progress=False).run() == 0
     got = read_csv(out)
