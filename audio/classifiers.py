@@ -16,7 +16,8 @@ Model files hold one model each, with its configuration and label maps: sklearn 
 joblib pickles (``.joblib``, checked against the scikit-learn version that wrote them), the torch
 nets of :mod:`audio.nets` are ``.pt`` files (a state dict and a JSON-able config, loaded with
 ``weights_only=True``). :func:`load_model` reads either and fails with :class:`ModelFileError`,
-naming the file, on a wrong or corrupt one.
+naming the file, on a wrong or corrupt one. (A joblib file is a pickle: load only model files
+you trust; the ``.pt`` files hold tensors and plain values only.)
 """
 
 from __future__ import annotations

@@ -66,7 +66,10 @@ class Audio:
 def mix_down(samples: np.ndarray) -> np.ndarray:
     """Mean over channels: ``(n, c)`` or ``(n,)`` to ``(n,)`` float32."""
     s = np.asarray(samples, dtype=np.float32)
-    return s if s.ndim == 1 else s.mean(axis=1)
+    if s.ndim == 1:
+        return s
+    # A matrix-vector product: numpy's mean along short rows is ~10x slower (8 channels).
+    return s @ np.full(s.shape[1], 1 / s.shape[1], np.float32)
 
 
 def read_audio(path: str | Path) -> Audio:

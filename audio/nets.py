@@ -99,6 +99,10 @@ class CNNConfig:
     """Hidden units of a GRU over the conv features in time (a CRNN); 0: pooling only (a CNN)."""
     freq_pools: int = 2
     """Conv blocks that also halve the frequency axis (the others pool time only)."""
+    freq_shift: int = 4
+    """Training augmentation: shift each clip's mel bands by a random -k..k (0: none). One band
+    is ~11 % in frequency near 1 kHz: +-4 bands mimic containers +-50 % taller or shorter,
+    whose air-column resonances lie at scaled frequencies."""
     targets: Literal["multitask", "joint", "separate"] = "multitask"
     """Heads: type + level on one trunk, one 7-class head, or two nets."""
     seeds: tuple[int, ...] = (0,)
@@ -274,6 +278,7 @@ class _NetClassifier:
                 if len(idx) < 2 and n >= 2:  # batch norm needs two samples
                     continue
                 x, lengths = _pad([seqs[i] for i in idx], multiple=self._pad_multiple)
+                x = self._augment(x, rng)
                 outs = net(x, lengths)
                 # -1 marks an unknown target (the scenario of an unlabelled clip): no loss
                 loss = sum(nn.functional.cross_entropy(o, y[idx], ignore_index=-1)
@@ -285,6 +290,10 @@ class _NetClassifier:
                 sched.step()
 
     _pad_multiple = 1
+
+    def _augment(self, x, rng: np.random.Generator):
+        """A training batch, augmented (the default: as it is)."""
+        return x
 
     def predict_features(self, features) -> FillingPrediction:
         torch, _, _, _ = _torch_modules()
@@ -412,6 +421,18 @@ class MelCNN(_NetClassifier):
                 f = f[start : start + m]
             out.append(f)
         return out
+
+    def _augment(self, x, rng: np.random.Generator):
+        """Shift each training clip's mel bands by a random -k..k (edge bands repeated)."""
+        k = self.config.freq_shift
+        if k <= 0:
+            return x
+        import torch
+
+        shifts = rng.integers(-k, k + 1, size=len(x))
+        n = x.shape[2]
+        idx = np.clip(np.arange(n)[None, :] - shifts[:, None], 0, n - 1)
+        return torch.gather(x, 2, torch.from_numpy(idx)[:, None, :].expand(-1, x.shape[1], -1))
 
     def _fit_norm(self, seqs):
         allf = np.concatenate(seqs)

@@ -145,8 +145,8 @@ def _synthetic_set(seed: int, per_container: int):
 def bench_synthetic(args) -> None:
     for seed in args.synthetic_seeds:
         names = DEFAULT_MEMBERS["audio"]
-        makers = {n: (lambda k=k: build_members(names, input="audio", seed=0, threads=args.threads)[k])
-                  for k, n in enumerate(names)}
+        makers = {m.name: (lambda k=k: build_members(names, input="audio", seed=0, threads=args.threads)[k])
+                  for k, m in enumerate(build_members(names, input="audio", seed=0))}
         # features of each clip for each member, one container's audio in memory at a time
         from audio.synthesis import synthesize_ccm_like_set
 
@@ -172,10 +172,13 @@ def bench_synthetic(args) -> None:
             f = np.asarray(feats[n]) if isinstance(feats[n][0], np.ndarray) and feats[n][0].ndim == 1 else feats[n]
             results[n] = cross_validate(make, f, ft, fl, cid, name=n, progress=True, scenario=scenario)
             print(f"  {n}: type {results[n].type_mean:.3f}, level {results[n].level_mean:.3f}", file=sys.stderr)
-        rows = list(results.values()) + _ensemble_rows(results, {"ensemble rf+cnn": list(makers)}, ft, fl, cid)
+        groups = {f"ensemble {'+'.join(makers)} (default)": list(makers)}
+        if len(makers) > 2:
+            groups[f"ensemble {'+'.join(list(makers)[:2])}"] = list(makers)[:2]
+        rows = list(results.values()) + _ensemble_rows(results, groups, ft, fl, cid)
         print(f"weighted F1, synthetic audio seed {seed}, 3-fold CV by container")
         print(format_cv_table(rows))
-        _confusions(rows[-1], ft, fl, OUT / f"synthetic_{seed}", "ensemble")
+        _confusions(rows[len(results) + 1], ft, fl, OUT / f"synthetic_{seed}", "ensemble")
 
 
 def bench_clips(args) -> None:
@@ -224,12 +227,16 @@ def bench_timing(args) -> None:
           f"{audio.duration:.2f} s 8-channel clip, features included: {1000 * dt:.1f} ms per clip")
     from audio.io import Audio
 
-    long = Audio(np.tile(audio.samples, (6, 1)), audio.rate)  # the same clip 6 times: 21 s
-    ens.predict([long])
-    t = time.perf_counter()
-    for _ in range(5):
+    # Real CCM recordings last 6.7 s (median) and 14.4 s (90th percentile), from the frame
+    # counts of their VGGish embeddings (0.96 s a frame): the clip repeated to those lengths.
+    for reps, label in ((2, "about the median real CCM length"), (4, "about the 90th percentile"), (6, "longer")):
+        long = Audio(np.tile(audio.samples, (reps, 1)), audio.rate)
         ens.predict([long])
-    print(f"  the same for a {long.duration:.1f} s clip (it, 6 times): {1000 * (time.perf_counter() - t) / 5:.1f} ms")
+        t = time.perf_counter()
+        for _ in range(5):
+            ens.predict([long])
+        print(f"  the same clip {reps} times, {long.duration:.1f} s ({label}): "
+              f"{1000 * (time.perf_counter() - t) / 5:.1f} ms")
     # the embedding ensemble: train once on containers 1..9, time predictions of the test set
     folder = read_embedding_folder(SHARED / "ccm_vggish")
     lab = folder.labelled()

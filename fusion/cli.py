@@ -183,6 +183,8 @@ class Synth:
     """RGB and IR as mp4 (as CCM) or lossless PNG folders."""
     audio_duration: tuple[float, float] | None = None
     """Range of clip durations in seconds (default: the synthesiser's own, ~5-20 s)."""
+    workers: int = 2
+    """Recordings made side by side in this many processes (the files do not depend on it)."""
 
     def run(self) -> int:
         from .synth import SynthConfig, synthesize_recordings
@@ -193,7 +195,7 @@ class Synth:
         config = SynthConfig(n=self.n, seed=self.seed, n_frames=self.n_frames, scale=self.scale,
                              calib=self.calib, rig_jitter=self.rig_jitter, containers=self.containers,
                              video=self.video, audio_duration=self.audio_duration)
-        rows = synthesize_recordings(self.out, config)
+        rows = synthesize_recordings(self.out, config, workers=self.workers)
         print(f"wrote {len(rows)} recording(s) to {self.out} (annotation.csv, ground truth in {self.out / '_gt'})")
         return 0
 

@@ -21,7 +21,7 @@ from audio.synthesis import ContainerAcoustics, ccm_filling_combinations, synthe
 from calib.calibfile import read_ccm_calibration
 from calib.camera import Intrinsics, Rig, View, look_at
 from recon.containers import CCM_CONTAINERS, BoxContainer, Container, RoundContainer, random_container
-from recon.render import render_recording
+from recon.render import render_recording, set_ray_casting_threads
 from recon.scene import D435_IMAGER_OFFSETS, random_rig, random_scene
 
 from .ccm import write_annotations, write_recording
@@ -251,79 +251,138 @@ def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) 
     (out / "scene.json").write_text(json.dumps(info, indent=1))
 
 
-def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), *, progress: bool = True) -> list[dict]:
+_BASE_RIGS: dict[str, Rig] = {}
+
+
+def _base_rig(calib: Path | None) -> Rig:
+    """The set's base rig, read once per process (worker processes read it themselves)."""
+    key = str(calib)
+    if key not in _BASE_RIGS:
+        _BASE_RIGS[key] = ccm_like_rig() if calib is None else load_rig(calib)
+    return _BASE_RIGS[key]
+
+
+def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int) -> tuple[dict, dict]:
+    """Draw, render and write recording ``k`` of the set; returns its annotation row and the
+    seconds spent per stage. Everything comes from the stream ``(seed, k)``."""
+    t0 = time.perf_counter()
+    base = _base_rig(config.calib)
+    rng = np.random.default_rng([config.seed, k])
+    d = _draw(rng, k, config)
+    scene = random_scene(
+        rng,
+        container=d.container,
+        filling_type=FILLING_TYPES[d.filling_type],  # type: ignore[arg-type]
+        filling_fraction=LEVEL_FRACTIONS[d.filling_level],
+        n_frames=config.n_frames,
+        held=d.scenario != 0,
+    )
+    rig = base
+    if rng.random() < config.rig_jitter:
+        rig, d.jittered = random_rig(rng, base), True
+    t1 = time.perf_counter()
+    frames = render_recording(scene, rig, rng=rng, scale=config.scale, workers=render_threads)
+    t2 = time.perf_counter()
+    # The rig that estimators see: the calibrated views, and c4 without extrinsics as in CCM.
+    written_rig = Rig({v.name: (v if v.has_extrinsics else View(v.name, v.intrinsics)) for v in rig})
+    if config.scale != 1.0:
+        written_rig = Rig({
+            v.name: View(v.name, {k2: i.scaled(config.scale) for k2, i in v.intrinsics.items()}, v.extrinsics)
+            for v in written_rig
+        })
+    duration = None
+    if config.audio_duration is not None:
+        duration = float(rng.uniform(*config.audio_duration))
+    audio = synthesize_clip(
+        filling_type=d.filling_type,
+        filling_level=d.filling_level,
+        container=container_acoustics(d.container),
+        rng=rng,
+        scenario=d.scenario,
+        duration=duration,
+    )
+    t3 = time.perf_counter()
+    rid_int = config.first_id + k
+    stream_frames = {
+        view: {
+            "rgb": [f.rgb for f in seq],
+            "ir1": [f.ir1 for f in seq],
+            "ir2": [f.ir2 for f in seq],
+            "depth": [f.depth for f in seq],
+        }
+        for view, seq in frames.items()
+    }
+    rid = write_recording(out, rid_int, rig=written_rig, frames=stream_frames,
+                          audio=audio, video=config.video)
+    _write_ground_truth(out / "_gt", rid, d, scene, frames, written_rig)
+    t4 = time.perf_counter()
+    seconds = {"scene": t1 - t0, "render": t2 - t1, "audio": t3 - t2, "write": t4 - t3}
+    return _annotation_row(rid_int, d, scene), seconds
+
+
+def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), *, progress: bool = True,
+                          workers: int = 2) -> list[dict]:
     """Write ``config.n`` synthetic recordings to ``out`` (CCM 2021 layout).
 
     Writes ``out/view{1..4}/...``, ``out/audio/...``, ``out/annotation.csv`` (official columns,
     exact ground truth) and ``out/_gt/<id>/`` (masks, meshes, poses, scene parameters), plus
-    ``out/_gt/manifest.json`` with the configuration.
+    ``out/_gt/manifest.json`` with the configuration and the seconds each recording took.
+
+    Parameters
+    ----------
+    out : path
+    config : SynthConfig
+    progress : bool
+        A progress bar on stderr.
+    workers : int
+        Recordings made side by side in this many processes (one thread each); with one, the
+        views of each recording are rendered in two threads instead. The files do not depend
+        on it.
 
     Returns
     -------
     rows : list of dict
-        The annotation rows.
+        The annotation rows, in recording order.
     """
     from tqdm import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    base = ccm_like_rig() if config.calib is None else load_rig(config.calib)
-    rows = []
-    timings = []
-    bar = tqdm(range(config.n), desc="synth", unit="rec", disable=not progress, file=sys.stderr)
-    for k in bar:
-        t0 = time.perf_counter()
-        rng = np.random.default_rng([config.seed, k])
-        d = _draw(rng, k, config)
-        scene = random_scene(
-            rng,
-            container=d.container,
-            filling_type=FILLING_TYPES[d.filling_type],  # type: ignore[arg-type]
-            filling_fraction=LEVEL_FRACTIONS[d.filling_level],
-            n_frames=config.n_frames,
-            held=d.scenario != 0,
-        )
-        rig = base
-        if rng.random() < config.rig_jitter:
-            rig, d.jittered = random_rig(rng, base), True
-        frames = render_recording(scene, rig, rng=rng, scale=config.scale)
-        # The rig that estimators see: the calibrated views, and c4 without extrinsics as in CCM.
-        written_rig = Rig({v.name: (v if v.has_extrinsics else View(v.name, v.intrinsics)) for v in rig})
-        if config.scale != 1.0:
-            written_rig = Rig({
-                v.name: View(v.name, {k2: i.scaled(config.scale) for k2, i in v.intrinsics.items()}, v.extrinsics)
-                for v in written_rig
-            })
-        duration = None
-        if config.audio_duration is not None:
-            duration = float(rng.uniform(*config.audio_duration))
-        audio = synthesize_clip(
-            filling_type=d.filling_type,
-            filling_level=d.filling_level,
-            container=container_acoustics(d.container),
-            rng=rng,
-            scenario=d.scenario,
-            duration=duration,
-        )
-        rid_int = config.first_id + k
-        stream_frames = {
-            view: {
-                "rgb": [f.rgb for f in seq],
-                "ir1": [f.ir1 for f in seq],
-                "ir2": [f.ir2 for f in seq],
-                "depth": [f.depth for f in seq],
-            }
-            for view, seq in frames.items()
-        }
-        rid = write_recording(out, rid_int, rig=written_rig, frames=stream_frames, audio=audio, video=config.video)
-        _write_ground_truth(out / "_gt", rid, d, scene, frames, written_rig)
-        rows.append(_annotation_row(rid_int, d, scene))
-        write_annotations(out / "annotation.csv", rows)
-        timings.append(time.perf_counter() - t0)
-        bar.set_postfix(s_per_rec=f"{np.mean(timings):.1f}")
+    _base_rig(config.calib)  # a bad calibration folder fails here, before any process starts
+    done: dict[int, tuple[dict, dict]] = {}
+    bar = tqdm(total=config.n, desc="synth", unit="rec", disable=not progress, file=sys.stderr)
+    t_start = time.perf_counter()
+
+    def finished(k: int, result: tuple[dict, dict]) -> None:
+        done[k] = result
+        # The CSV always lists the recordings written so far, in order: a stopped run leaves a
+        # usable root.
+        write_annotations(out / "annotation.csv", [done[i][0] for i in sorted(done)])
+        bar.update(1)
+        bar.set_postfix(s_per_rec=f"{(time.perf_counter() - t_start) / len(done):.1f}")
+
+    workers = max(1, min(workers, config.n))
+    if workers == 1:
+        for k in range(config.n):
+            finished(k, _synthesize_one(out, config, k, 2))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn: Open3D and torch hold threads that a fork would copy mid-state.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=set_ray_casting_threads,
+                                 initargs=(1,)) as ex:
+            futures = {ex.submit(_synthesize_one, out, config, k, 1): k for k in range(config.n)}
+            for fut in as_completed(futures):
+                finished(futures[fut], fut.result())
+    bar.close()
+    rows = [done[k][0] for k in range(config.n)]
     manifest = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-        "seconds_per_recording": timings,
+        "seconds_total": time.perf_counter() - t_start,
+        "workers": workers,
+        "seconds_per_recording": [done[k][1] for k in range(config.n)],
     }
     (out / "_gt" / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return rows

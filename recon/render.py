@@ -29,6 +29,7 @@ anti-aliasing), so masks are exact pixel-centre coverage of the meshes.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -47,6 +48,7 @@ __all__ = [
     "render_view",
     "render_recording",
     "iter_recording",
+    "set_ray_casting_threads",
 ]
 
 _ROLES = {"static": 0, "container": 1, "filling": 2, "hand": 3, "arm": 3}
@@ -96,6 +98,18 @@ class RenderedFrame:
 # -- geometry ------------------------------------------------------------------------------------
 
 
+_CAST_THREADS = [0]  # Open3D's threads per cast (0: all cores)
+
+
+def set_ray_casting_threads(n: int) -> None:
+    """Threads of each Open3D ray cast in this process (0: all cores, the default). Processes
+    that render side by side should take one each: two casts of two threads on two cores
+    only contend."""
+    if n < 0:
+        raise ValueError(f"threads must be >= 0, got {n}")
+    _CAST_THREADS[0] = int(n)
+
+
 class _Hits:
     __slots__ = ("t", "obj", "prim", "uv", "normal")
 
@@ -134,9 +148,11 @@ class _Geometry:
             self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
 
     def smooth_normals(self, i: int) -> np.ndarray:
+        """World vertex normals of object ``i`` per face corner, ``(n_faces, 9) float32``: one
+        gather per hit (instead of one for the face and three for its corners)."""
         if self.vertex_normals[i] is None:
-            vn = np.asarray(self.objects[i].mesh.vertex_normals) @ self.to_world[i][:3, :3].T
-            self.vertex_normals[i] = vn.astype(np.float32)
+            vn = (np.asarray(self.objects[i].mesh.vertex_normals) @ self.to_world[i][:3, :3].T).astype(np.float32)
+            self.vertex_normals[i] = np.ascontiguousarray(vn[np.asarray(self.faces[i])].reshape(-1, 9))
         return self.vertex_normals[i]
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> _Hits:
@@ -147,7 +163,7 @@ class _Geometry:
         rays = np.empty((len(dirs), 6), np.float32)
         rays[:, :3] = origins
         rays[:, 3:] = dirs
-        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_CAST_THREADS[0])
         t = r["t_hit"].numpy()
         gid = r["geometry_ids"].numpy()
         # Misses carry INVALID_ID (2^32 - 1): clamp them onto the table's last entry (-1).
@@ -250,15 +266,33 @@ def _pixel_dirs(cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     dz : (h * w,) float32
         Their z component in the camera frame (depth = distance * dz).
     """
-    if cam.intrinsics.has_distortion:
+    intr = cam.intrinsics
+    # Cached per pose too: half the recordings of a set share the base rig's poses.
+    key = (intr.K.tobytes(), intr.dist.tobytes(), intr.width, intr.height, cam.R.tobytes())
+    hit = _PIXEL_DIRS.get(key)
+    if hit is not None:
+        return hit
+    if intr.has_distortion:
         _, d = cam.pixel_rays()
-        return d.astype(np.float32), (d @ cam.R[2]).astype(np.float32)
-    x, y, z = _camera_dirs(cam.intrinsics)
-    R = cam.R.astype(np.float32)
-    d = np.empty((x.size, 3), np.float32)
-    for k in range(3):  # world = R^T cam, component-wise (BLAS on (n, 3) is slower here)
-        d[:, k] = R[0, k] * x + R[1, k] * y + R[2, k] * z
-    return d, z
+        out = d.astype(np.float32), (d @ cam.R[2]).astype(np.float32)
+    else:
+        x, y, z = _camera_dirs(intr)
+        R = cam.R.astype(np.float32)
+        d = np.empty((x.size, 3), np.float32)
+        for k in range(3):  # world = R^T cam, component-wise (BLAS on (n, 3) is slower here)
+            d[:, k] = R[0, k] * x + R[1, k] * y + R[2, k] * z
+        out = d, z
+    for a in out:
+        a.setflags(write=False)
+    with _PIXEL_DIRS_LOCK:  # views render in threads
+        if len(_PIXEL_DIRS) >= 12:  # the 12 imagers of one rig
+            _PIXEL_DIRS.pop(next(iter(_PIXEL_DIRS)))
+        _PIXEL_DIRS[key] = out
+    return out
+
+
+_PIXEL_DIRS: dict = {}
+_PIXEL_DIRS_LOCK = threading.Lock()
 
 
 def _project_fast(cam: Camera, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -284,14 +318,13 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
-def _apply(T: np.ndarray, p: np.ndarray, *, rotate_only: bool = False) -> np.ndarray:
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) transform to points (n, 3) component-wise, keeping p's dtype."""
     R = T[:3, :3].astype(p.dtype)
     out = np.empty_like(p)
     for k in range(3):
         out[:, k] = R[k, 0] * p[:, 0] + R[k, 1] * p[:, 1] + R[k, 2] * p[:, 2]
-        if not rotate_only:
-            out[:, k] += p.dtype.type(T[k, 3])
+        out[:, k] += p.dtype.type(T[k, 3])
     return out
 
 
@@ -398,6 +431,8 @@ class _Shader:
         self.ambient = scene.ambient
         self.sensor = sensor
         self.w2p = projector_w2p
+        # The projector's centre in the world, for its incidence on the surfaces.
+        self.projector_centre = (-projector_w2p[:3, :3].T @ projector_w2p[:3, 3]).astype(np.float32)
 
     def shade(self, kind, surfaces, obj, p, q, n, d) -> np.ndarray:
         """Radiance of opaque hits: (m, 3) linear rgb or (m,) IR in [0, ~1]."""
@@ -436,8 +471,8 @@ class _Shader:
         with np.errstate(divide="ignore", invalid="ignore"):
             dots = projector_dots(pp[:, 0] / z, pp[:, 1] / z)
             r2 = _dot(pp, pp)
-            n_p = _apply(self.w2p, n, rotate_only=True)
-            cos_p = np.clip(-_dot(n_p, pp) / np.sqrt(r2), 0.0, None)
+            # The projector's rotation keeps dot products: n_p . p_p = n . (p - c).
+            cos_p = np.clip((_dot(n, self.projector_centre) - _dot(n, p)) / np.sqrt(r2), 0.0, None)
             irr = np.float32(cfg.projector_power) * dots * cos_p / np.maximum(r2, np.float32(1e-4))
         irr[~(z > 0)] = 0
         return out * (np.float32(cfg.ir_ambient) * (np.float32(0.55) + np.float32(0.45) * lam) + irr)
@@ -460,6 +495,9 @@ def _encode_ir(c: np.ndarray, gain: float) -> np.ndarray:
 # -- per imager ---------------------------------------------------------------------------------
 
 
+_STATIC_BLOCK = 1 << 15  # rays per block of a static layer
+
+
 class _Imager:
     """One imager of a view: cached rays and static layer, and per-frame compositing."""
 
@@ -473,9 +511,16 @@ class _Imager:
         self.dirs, self.dz = _pixel_dirs(cam)
         self.shader = shader
         self.scene = scene
-        hits = static.cast(self.origin.astype(np.float32), self.dirs)
-        self.t_static = hits.t
-        self.color_static = self._shade_hits(static, hits, np.arange(self.n))
+        # In blocks whose temporaries stay in the core's cache: whole-image (n, 3) temporaries
+        # make this memory-bound, worst when two processes render side by side.
+        self.t_static = np.empty(self.n, np.float32)
+        self.color_static = np.empty((self.n, 3) if self.kind == "rgb" else self.n, np.float32)
+        origin32 = self.origin.astype(np.float32)
+        for a in range(0, self.n, _STATIC_BLOCK):
+            b = min(a + _STATIC_BLOCK, self.n)
+            hits = static.cast(origin32, self.dirs[a:b])
+            self.t_static[a:b] = hits.t
+            self.color_static[a:b] = self._shade_hits(static, hits, np.arange(a, b))
         self._prev = None
         self._prev_uv = None
         enc = _encode_rgb if self.kind == "rgb" else _encode_ir
@@ -499,9 +544,10 @@ class _Imager:
         # Face the viewer.
         flip = _dot(n, d) > 0
         n[flip] *= -1
-        q = p  # texture coordinates: the object's frame
+        q = p  # texture coordinates: the object's frame (only textured surfaces read them)
         for i, T in enumerate(geom.from_world):
-            if np.array_equal(T, np.eye(4)):
+            sf = geom.objects[i].surface
+            if sf.texture == "plain" or not sf.texture_colors or np.array_equal(T, np.eye(4)):
                 continue
             if len(geom.objects) == 1:
                 q = _apply(T, p)
@@ -530,11 +576,13 @@ class _Imager:
             s = np.flatnonzero(obj == i)
             if s.size == 0:
                 continue
-            f = geom.faces[i][prim[s].astype(np.intp)]
-            vn = geom.smooth_normals(i)
+            g = geom.smooth_normals(i)[prim[s].astype(np.intp)]
             u, v = uv[s, 0:1], uv[s, 1:2]
-            nn = vn[f[:, 0]] * (1 - u - v) + vn[f[:, 1]] * u + vn[f[:, 2]] * v
-            n[s] = nn / np.maximum(np.sqrt(_dot(nn, nn)), 1e-12)[:, None]
+            n0 = g[:, 0:3]
+            nn = n0 + (g[:, 3:6] - n0) * u
+            nn += (g[:, 6:9] - n0) * v
+            nn *= (1 / np.maximum(np.sqrt(_dot(nn, nn)), np.float32(1e-12)))[:, None]
+            n[s] = nn
         return n
 
     def roi(self, fr: _Frame) -> np.ndarray:
@@ -955,10 +1003,23 @@ def _prepare(scene: Scene, rig: Rig, rng: np.random.Generator, views: Sequence[s
     children = dict(zip(rig.names, kids))
     n_max = max(v.intrinsics[k].width * v.intrinsics[k].height * 3 for v in chosen for k in v.imagers)
     n_max = int(np.ceil(n_max * scale * scale)) + 1
-    pool = NoisePool(kids[-1], int(n_max * 1.5))
+    pool = _shared_noise(int(n_max * 1.5)).fork(kids[-1])
     for sigma in (sensor.rgb_noise, sensor.ir_noise):
         pool.int_normal(1, sigma)  # build the integer tables before any thread reads them
     return chosen, children, pool
+
+
+_NOISE: dict[int, NoisePool] = {}
+
+
+def _shared_noise(size: int) -> NoisePool:
+    """One block of noise numbers per size, from a fixed seed, shared by every recording: each
+    reads it at offsets from its own generator (so its noise still depends on its seed only),
+    and the block is drawn once per process instead of once per recording."""
+    if size not in _NOISE:
+        _NOISE.clear()
+        _NOISE[size] = NoisePool(np.random.default_rng(0x5EED), size)
+    return _NOISE[size]
 
 
 def iter_recording(scene: Scene, rig: Rig, *, rng: np.random.Generator,

@@ -20,8 +20,9 @@ Depth (active stereo between ir1 and ir2, measured in the ir1 frame):
   beside a nearer object, which ir1 cannot see) report 0. The result is z in the rgb frame,
   re-quantised to 1 mm.
 
-Noise is drawn from a :class:`NoisePool`: one block of random numbers per recording read at
-random offsets, so that a frame's noise costs a slice, not a fresh draw. Each frame's noise is
+Noise is drawn from a :class:`NoisePool`: one block of random numbers read at random offsets
+(drawn from each recording's own generator), so that a frame's noise costs a slice, not a
+fresh draw. Each frame's noise is
 white; two frames' noise fields are shifted copies of each other at worst.
 """
 

@@ -334,6 +334,23 @@ def test_cnn_default_size_and_round_trip(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # ensembles
 
+def test_cnn_frequency_shift_moves_bands_and_keeps_padding():
+    import torch
+
+    x = torch.zeros((3, 5, 8))
+    x[:, :4, 3] = 1.0  # one lit band; the last frame is padding (zeros)
+    cnn = MelCNN(CNNConfig(freq_shift=2))
+    rng = np.random.default_rng(1)
+    y = cnn._augment(x, rng)
+    shifts = np.random.default_rng(1).integers(-2, 3, size=3)
+    assert y.shape == x.shape
+    for i, s in enumerate(shifts):
+        lit = np.flatnonzero(y[i, 0].numpy())
+        assert list(lit) == [3 + s]  # the band moved by the clip's shift, nothing else lit
+        assert not y[i, 4].any()  # padding stays silent
+    assert MelCNN(CNNConfig(freq_shift=0))._augment(x, rng) is x
+
+
 
 def test_ensemble_average_and_files(tmp_path):
     a = FillingPrediction(np.array([[1.0, 0, 0, 0]]), np.array([[1.0, 0, 0]]))

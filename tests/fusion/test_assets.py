@@ -19,7 +19,10 @@ def test_committed_sample_regenerates_identically(shared_data, tmp_path):
     cfg["calib"] = REPO / cfg["calib"]
     cfg["audio_duration"] = tuple(cfg["audio_duration"])
     out = tmp_path / "sample"
-    synthesize_recordings(out, SynthConfig(**cfg), progress=False)
+    # The committed sample was written by one process (manifest "workers": 1); two worker
+    # processes must write the same files.
+    assert manifest["workers"] == 1
+    synthesize_recordings(out, SynthConfig(**cfg), progress=False, workers=2)
     assert (out / "annotation.csv").read_text() == (SAMPLE / "annotation.csv").read_text()
     committed, fresh = list_recordings(SAMPLE), list_recordings(out)
     assert not committed.errors and len(committed) == 3
