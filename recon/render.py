@@ -591,11 +591,14 @@ class _Imager:
         The first frame (or one rendered out of order) takes the projected convex hulls of the
         parts' oriented bounding boxes, grown by 2 pixels. The next frame takes the previous
         frame's silhouette of each part (every pixel whose ray met it, in front of the static
-        layer or behind it), grown by the largest image motion of a corner of its box between
-        the two frames plus a margin: a rigid motion moves no point of a box farther than its
-        farthest-moving corner (up to perspective, which the margin covers). A part that reaches
-        out of the image also adds its hull within that distance of the border, where points
-        come in from outside; one crossing the camera's near plane takes its whole hull.
+        layer or behind it), moved by the mean image motion of its box's corners and grown by
+        how far any corner of any part moved otherwise, plus a margin: under a rigid motion a
+        point of a box moves by a convex combination of its corners' motions, so no farther
+        from their mean than the farthest corner (up to perspective, which the margin covers).
+        Taking every part's corners bounds what was hidden behind another part, too. A part
+        that reaches out of the image also adds its hull within its largest motion of the
+        border, where points come in from outside; one crossing the camera's near plane takes
+        its whole hull.
         """
         uvs, whole = {}, {}
         for i, c in fr.corners.items():
@@ -609,6 +612,7 @@ class _Imager:
 
         mask = np.zeros((self.h, self.w), np.uint8)
         pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)
+        moves = {}
         for i, uv in uvs.items():
             old = prev[2].get(i)
             if uv is None:
@@ -616,7 +620,8 @@ class _Imager:
             if old is None or not whole[i]:
                 _fill_hull(mask, uv, pad)  # crossing the camera's near plane: its whole hull
                 continue
-            motion = float(np.max(np.linalg.norm(uv - old, axis=1)))
+            moves[i] = uv - old
+            motion = float(np.max(np.linalg.norm(moves[i], axis=1)))
             r = int(np.ceil(motion * 1.3 + 2.0))
             both = np.vstack([uv, old])
             if np.any((both < -0.5) | (both > [self.w - 0.5, self.h - 0.5])):
@@ -626,17 +631,37 @@ class _Imager:
                 _fill_hull(hull, uv, pad)
                 hull[r:self.h - r, r:self.w - r] = 0
                 mask |= hull
+        every = np.vstack(list(moves.values())) if moves else None
+        for i, mv in moves.items():
             sil = prev[1][prev[3] == i]
             if sil.size == 0:
                 continue
+            mean = mv.mean(axis=0)
+            spread = float(np.max(np.linalg.norm(every - mean, axis=1)))
+            r = int(np.ceil(spread * 1.3 + 0.3 * float(np.hypot(*mean)) + 3.0))
+            du, dv = (int(round(x)) for x in mean)
             vv, uu = np.divmod(sil, self.w)
-            v0, v1 = max(vv.min() - r, 0), min(vv.max() + r + 1, self.h)
-            u0, u1 = max(uu.min() - r, 0), min(uu.max() + r + 1, self.w)
-            m = np.zeros((v1 - v0, u1 - u0), np.uint8)
+            vv, uu = vv + dv, uu + du  # may leave the image: its dilation may come back in
+            near = (vv >= -r) & (vv < self.h + r) & (uu >= -r) & (uu < self.w + r)
+            if not near.any():
+                continue
+            vv, uu = vv[near], uu[near]
+            # The current hull always holds the part: take it where it is the smaller region
+            # (large or wild corner motions, e.g. of an arm close to the camera).
+            hu = np.clip(uvs[i], [0, 0], [self.w, self.h])
+            hull_box = np.prod(hu.max(axis=0) - hu.min(axis=0) + 2 * pad)
+            if (np.ptp(vv) + 2 * r) * (np.ptp(uu) + 2 * r) >= hull_box:
+                _fill_hull(mask, uvs[i], pad)
+                continue
+            v0, u0 = vv.min() - r, uu.min() - r
+            m = np.zeros((vv.max() + r + 1 - v0, uu.max() + r + 1 - u0), np.uint8)
             m[vv - v0, uu - u0] = 1
             # A square kernel is separable (fast) and covers the disc of radius r.
             m = cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-            mask[v0:v1, u0:u1] |= m
+            a0, b0 = max(v0, 0), max(u0, 0)
+            a1, b1 = min(v0 + m.shape[0], self.h), min(u0 + m.shape[1], self.w)
+            if a0 < a1 and b0 < b1:
+                mask[a0:a1, b0:b1] |= m[a0 - v0 : a1 - v0, b0 - u0 : b1 - u0]
         return np.flatnonzero(mask.ravel())
 
     def _hull_roi(self, uvs) -> np.ndarray:
@@ -938,7 +963,9 @@ class ViewRenderer:
             if idx1.size:
                 t = sensed1[idx1]
                 ok = np.isfinite(t)
-                pts = im1.origin + im1.dirs[idx1] * np.where(ok, t, 0.0)[:, None]
+                # The arithmetic of _stereo_init, so that a static pixel gets the same answer
+                # inside the region of interest as outside it.
+                pts = im1.origin.astype(np.float32) + im1.dirs[idx1] * np.where(ok, t, 0.0)[:, None]
                 b, ins, zz = self._ir2_lookup(pts)
                 vis[idx1] = self._visible_in_ir2(b, ins & ok, zz, zmap2)
             invalid |= ~vis

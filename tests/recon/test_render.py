@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from calib import Intrinsics, Rig, View, look_at, read_ccm_calibration
+from recon import render
 from recon.containers import BoxContainer, ccm_container
 from recon.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
 from recon.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
@@ -144,6 +145,27 @@ def test_sequential_frames_equal_fresh_renders(ccm_rig):
             for k in ("mask_rgb", "mask_ir1", "mask_ir2", "amodal_rgb", "amodal_ir1", "amodal_ir2"):
                 assert np.array_equal(getattr(a, k), getattr(b, k)), (name, f, k)
             assert a.mask_rgb.sum() > 0
+
+
+def test_region_of_interest_changes_no_pixel(ccm_rig, monkeypatch):
+    """Tracing every pixel of every frame gives the same images, depth and masks as tracing the
+    region of interest only (which only saves time)."""
+    rng = np.random.default_rng(11)
+    scene = random_scene(rng, container=ccm_container(5), filling_type="water", filling_fraction=0.5,
+                         n_frames=3, motion=0.05)
+    rig = rig_for_scene(ccm_rig, scene)
+    keys = ("rgb", "ir1", "ir2", "depth", "mask_rgb", "mask_ir1", "amodal_rgb", "amodal_ir1")
+    for name in ("c3", "c4"):
+        seq = ViewRenderer(scene, rig[name], rng=np.random.default_rng(2), scale=0.25)
+        fast = [seq.render(f) for f in range(3)]
+        with monkeypatch.context() as m:
+            m.setattr(render._Imager, "roi", lambda self, fr: np.arange(self.n))
+            ref = ViewRenderer(scene, rig[name], rng=np.random.default_rng(2), scale=0.25)
+            full = [ref.render(f) for f in range(3)]
+        for f in range(3):
+            for k in keys:
+                assert np.array_equal(getattr(fast[f], k), getattr(full[f], k)), (name, f, k)
+        assert fast[2].mask_rgb.any()
 
 
 def plane_scene(cam, z0: float, *, objects=(), container_pose=None) -> Scene:
