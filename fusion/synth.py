@@ -337,7 +337,14 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
     workers : int
         Recordings made side by side in this many processes (one thread each); with one, the
         views of each recording are rendered in two threads instead. The files do not depend
-        on it.
+        on it. The processes are spawned: a script that calls this with ``workers > 1`` needs
+        the usual ``if __name__ == "__main__":`` guard.
+
+    Raises
+    ------
+    RuntimeError
+        Naming the recording that failed (the set stops there; ``annotation.csv`` lists the
+        recordings written so far).
 
     Returns
     -------
@@ -361,10 +368,18 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
         bar.update(1)
         bar.set_postfix(s_per_rec=f"{(time.perf_counter() - t_start) / len(done):.1f}")
 
+    def failed(k: int, e: Exception) -> RuntimeError:
+        return RuntimeError(f"synthetic recording {config.first_id + k} (seed {config.seed}, index {k}) "
+                            f"failed: {type(e).__name__}: {e}")
+
     workers = max(1, min(workers, config.n))
     if workers == 1:
         for k in range(config.n):
-            finished(k, _synthesize_one(out, config, k, 2))
+            try:
+                result = _synthesize_one(out, config, k, 2)
+            except Exception as e:
+                raise failed(k, e) from e
+            finished(k, result)
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -374,8 +389,17 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=set_ray_casting_threads,
                                  initargs=(1,)) as ex:
             futures = {ex.submit(_synthesize_one, out, config, k, 1): k for k in range(config.n)}
-            for fut in as_completed(futures):
-                finished(futures[fut], fut.result())
+            try:
+                for fut in as_completed(futures):
+                    k = futures[fut]
+                    try:
+                        result = fut.result()
+                    except Exception as e:
+                        raise failed(k, e) from e
+                    finished(k, result)
+            except BaseException:
+                ex.shutdown(cancel_futures=True)  # a failed recording stops the set at once
+                raise
     bar.close()
     rows = [done[k][0] for k in range(config.n)]
     manifest = {

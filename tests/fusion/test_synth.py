@@ -79,3 +79,10 @@ def test_cli_synth(tmp_path, capsys):
                  "--audio-duration", "3", "3.2"]) == 0
     assert "wrote 1 recording(s)" in capsys.readouterr().out
     assert (tmp_path / "s" / "annotation.csv").is_file()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_recording_is_named_and_stops_the_set(tmp_path, workers):
+    config = SynthConfig(n=2, seed=5, n_frames=1, scale=0.25, audio_duration=(0.1, 0.2))  # too short
+    with pytest.raises(RuntimeError, match=r"synthetic recording \d \(seed 5, index \d\) failed: ValueError: duration"):
+        synthesize_recordings(tmp_path / "s", config, progress=False, workers=workers)
