@@ -340,16 +340,16 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
         on it. The processes are spawned: a script that calls this with ``workers > 1`` needs
         the usual ``if __name__ == "__main__":`` guard.
 
+    Returns
+    -------
+    rows : list of dict
+        The annotation rows, in recording order.
+
     Raises
     ------
     RuntimeError
         Naming the recording that failed (the set stops there; ``annotation.csv`` lists the
         recordings written so far).
-
-    Returns
-    -------
-    rows : list of dict
-        The annotation rows, in recording order.
     """
     from tqdm import tqdm
 
@@ -373,6 +373,24 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
                             f"failed: {type(e).__name__}: {e}")
 
     workers = max(1, min(workers, config.n))
+    try:
+        _run_set(out, config, workers, finished, failed)
+    finally:
+        bar.close()
+    rows = [done[k][0] for k in range(config.n)]
+    manifest = {
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "seconds_total": time.perf_counter() - t_start,
+        "workers": workers,
+        "seconds_per_recording": [done[k][1] for k in range(config.n)],
+    }
+    (out / "_gt" / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    return rows
+
+
+def _run_set(out: Path, config: SynthConfig, workers: int, finished, failed) -> None:
+    """Make every recording of the set, here (``workers == 1``) or in worker processes; hand
+    each result to ``finished(k, result)`` as it comes, turn an error into ``failed(k, e)``."""
     if workers == 1:
         for k in range(config.n):
             try:
@@ -400,13 +418,3 @@ def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), 
             except BaseException:
                 ex.shutdown(cancel_futures=True)  # a failed recording stops the set at once
                 raise
-    bar.close()
-    rows = [done[k][0] for k in range(config.n)]
-    manifest = {
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-        "seconds_total": time.perf_counter() - t_start,
-        "workers": workers,
-        "seconds_per_recording": [done[k][1] for k in range(config.n)],
-    }
-    (out / "_gt" / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    return rows
