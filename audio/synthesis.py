@@ -816,13 +816,7 @@ def _water_slosh(sc: _Scene, fraction: float) -> None:
     wob = 0.02 * c.height * np.sin(2 * np.pi * rng.uniform(0.8, 2.0) * sc.tb) * sc.active()
     sc.fill[:] = fraction
     sc.fill_offset = wob
-    env = np.zeros(sc.n, dtype=np.float32)
-    width = int(rng.uniform(0.12, 0.3) * rate)
-    win = np.hanning(width).astype(np.float32)
-    for t, g in zip(times, intensity):
-        i = int(t * rate)
-        seg = env[i : i + width]
-        seg += g * win[: len(seg)]
+    env = _stroke_envelope(sc, times, intensity, int(rng.uniform(0.12, 0.3) * rate))
     noise = _noise(rng, sc.n, rate, 150.0, rng.uniform(2500, 5000))
     sc.cavity_in += 0.02 * math.sqrt(1.0 - fraction + 0.1) * noise * env
     k = rng.poisson(2.0 * len(times))
@@ -836,16 +830,21 @@ def _water_slosh(sc: _Scene, fraction: float) -> None:
     _grip_pulses(sc, times, intensity)
 
 
+def _stroke_envelope(sc: _Scene, times: np.ndarray, intensity: np.ndarray, width: int) -> np.ndarray:
+    """(n,) float32: a Hann pulse of ``width`` samples and height ``intensity`` at each stroke."""
+    env = np.zeros(sc.n, dtype=np.float32)
+    win = np.hanning(width).astype(np.float32)
+    for t, g in zip(times, intensity):
+        i = int(t * sc.rate)
+        seg = env[i : i + width]
+        seg += g * win[: len(seg)]
+    return env
+
+
 def _grip_pulses(sc: _Scene, times: np.ndarray, intensity: np.ndarray) -> None:
     """Friction of the grip at each stroke of a shake."""
     rng, rate = sc.rng, sc.rate
-    env = np.zeros(sc.n, dtype=np.float32)
-    width = int(rng.uniform(0.05, 0.15) * rate)
-    win = np.hanning(width).astype(np.float32)
-    for t, g in zip(times, intensity):
-        i = int(t * rate)
-        seg = env[i : i + width]
-        seg += g * win[: len(seg)]
+    env = _stroke_envelope(sc, times, intensity, int(rng.uniform(0.05, 0.15) * rate))
     level = 0.004 * rng.lognormal(0.0, 0.5)
     noise = _noise(rng, sc.n, rate, rng.uniform(200, 600), rng.uniform(3e3, 8e3))
     sc.outside += level * noise * env

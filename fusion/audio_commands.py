@@ -247,6 +247,22 @@ def _members(cmd, input: str):
                          grid=cmd.grid, threads=cmd.threads)
 
 
+def _open_labelled(cmd):
+    """Open ``cmd.root``, build ``cmd``'s members and featurise the labelled recordings (reporting
+    those skipped): ``(source, members, feats, kept, errors, seconds)``, or None once the error
+    is printed."""
+    try:
+        source = open_audio_source(cmd.root)
+        members = _members(cmd, source.input)
+    except (SourceError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return None
+    print(source.describe())
+    feats, kept, errors, secs = featurize_source(source, members, progress=cmd.progress, labelled_only=True)
+    _report(errors)
+    return source, members, feats, kept, errors, secs
+
+
 def _labels(kept):
     ft = np.array([i.filling_type for i in kept], int)
     fl = np.array([i.filling_level for i in kept], int)
@@ -268,13 +284,11 @@ def write_predictions(path: str | Path, ids: list[str], pred, *, id_column: str)
 
 
 @dataclass(frozen=True)
-class AudioTrain:
-    """Train the filling type and level models on ROOT and save them to a model folder."""
+class _ModelOptions:
+    """What `fillmass audio train` and `eval` share: the data and the models."""
 
     root: tyro.conf.Positional[Path]
-    """CCM root, folder of VGGish .npy files or audio files named as in CCM, or synthetic:SEED[:N]."""
-    out: Path = Path("audio_model")
-    """Model folder to write (ensemble.json and one file per model)."""
+    """CCM root (labelled), folder of VGGish .npy files or audio files named as in CCM, or synthetic:SEED[:N]."""
     models: tuple[str, ...] = ()
     """Members (rf, et, logreg, gru, cnn; a repeat is another seed); default: rf cnn for audio, gru gru rf et logreg for embeddings."""
     seed: int = 0
@@ -290,18 +304,21 @@ class AudioTrain:
     progress: bool = True
     """Show progress bars."""
 
+
+@dataclass(frozen=True)
+class AudioTrain(_ModelOptions):
+    """Train the filling type and level models on ROOT and save them to a model folder."""
+
+    out: Path = Path("audio_model")
+    """Model folder to write (ensemble.json and one file per model)."""
+
     def run(self) -> int:
         from audio.ensemble import Ensemble
 
-        try:
-            source = open_audio_source(self.root)
-            members = _members(self, source.input)
-        except (SourceError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
+        opened = _open_labelled(self)
+        if opened is None:
             return 2
-        print(source.describe())
-        feats, kept, errors, secs = featurize_source(source, members, progress=self.progress, labelled_only=True)
-        _report(errors)
+        source, members, feats, kept, errors, secs = opened
         if len(kept) < 2:
             print(f"error: {self.root}: {len(kept)} usable labelled recording(s); need labels to train",
                   file=sys.stderr)
@@ -322,42 +339,21 @@ class AudioTrain:
 
 
 @dataclass(frozen=True)
-class AudioEval:
+class AudioEval(_ModelOptions):
     """3-fold cross-validation by container (the seed's folds) of each model and the ensemble."""
 
-    root: tyro.conf.Positional[Path]
-    """Labelled CCM root, folder of VGGish .npy files or audio files named as in CCM, or synthetic:SEED[:N]."""
     out: Path | None = None
     """Folder for the table (cv.md), out-of-fold predictions (oof.csv) and confusion-matrix PNGs."""
-    models: tuple[str, ...] = ()
-    """Members (rf, et, logreg, gru, cnn); default: as `fillmass audio train`."""
-    seed: int = 0
-    """Seed of every model."""
-    epochs: int | None = None
-    """Override the nets' training epochs (quick runs)."""
-    grid: tuple[float, ...] = ()
-    """Override the grid the forests (trees) and logreg (C) tune on; one value: no tuning."""
-    consistency: Literal["project", "none"] = "project"
-    """Consistency of the ensemble's decisions (type none <=> level empty)."""
-    threads: int = 2
-    """CPU threads of torch and the forests."""
-    progress: bool = True
-    """Show progress bars."""
 
     def run(self) -> int:
         from audio.classifiers import LEVEL_NAMES, TYPE_NAMES
         from audio.ensemble import combine_predictions
         from audio.protocol import CCM_FOLDS, cross_validate, format_cv_table, save_confusion_matrix, score_predictions
 
-        try:
-            source = open_audio_source(self.root)
-            members = _members(self, source.input)
-        except (SourceError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
+        opened = _open_labelled(self)
+        if opened is None:
             return 2
-        print(source.describe())
-        feats, kept, errors, secs = featurize_source(source, members, progress=self.progress, labelled_only=True)
-        _report(errors)
+        source, members, feats, kept, errors, secs = opened
         ft, fl, cid, sc = _labels(kept)
         missing = [c for fold in CCM_FOLDS for c in fold if c not in set(cid.tolist())]
         if missing:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
@@ -163,6 +163,8 @@ class Demo:
 class Synth:
     """Write synthetic CCM recordings with exact ground truth (CCM 2021 layout + annotation.csv + _gt/)."""
 
+    # The options are SynthConfig's fields, repeated here because importing fusion.synth (Open3D,
+    # scipy.signal) would add ~1.5 s to every fillmass command; a test keeps the two in step.
     out: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="OUT")]
     """Output folder (a CCM split root)."""
     n: int = 8
@@ -192,9 +194,7 @@ class Synth:
         if self.n < 1:
             print("error: --n must be >= 1", file=sys.stderr)
             return 2
-        config = SynthConfig(n=self.n, seed=self.seed, n_frames=self.n_frames, scale=self.scale,
-                             calib=self.calib, rig_jitter=self.rig_jitter, containers=self.containers,
-                             video=self.video, audio_duration=self.audio_duration)
+        config = SynthConfig(**{f.name: getattr(self, f.name) for f in fields(SynthConfig) if hasattr(self, f.name)})
         rows = synthesize_recordings(self.out, config, workers=self.workers)
         print(f"wrote {len(rows)} recording(s) to {self.out} (annotation.csv, ground truth in {self.out / '_gt'})")
         return 0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 
 import numpy as np
@@ -106,13 +105,8 @@ def test_fill_height_holds_the_volume_fraction(cid):
     assert level_frequency(c, 0.9) == pytest.approx(cavity_resonance(c, 0.9), rel=1e-6)
 
 
-def test_ccm_presets_match_the_official_annotation(shared_data):
-    rows = list(csv.DictReader(open(shared_data / "ccm_annotations" / "ccm_train_annotation.csv")))
-    seen = {}
-    for r in rows:
-        seen.setdefault(int(r["container id"]), r)
-    assert sorted(seen) == list(range(1, 10))
-    for cid, r in seen.items():
+def test_ccm_presets_match_the_official_annotation(ccm_train_containers):
+    for cid, r in ccm_train_containers.items():
         c = ccm_container_acoustics(cid)
         assert c.kind == ("cup" if cid <= 3 else "glass" if cid <= 6 else "box")
         assert c.capacity == pytest.approx(float(r["container capacity"]) * 1e-6, rel=1e-9)

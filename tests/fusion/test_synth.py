@@ -81,6 +81,21 @@ def test_cli_synth(tmp_path, capsys):
     assert (tmp_path / "s" / "annotation.csv").is_file()
 
 
+def test_cli_synth_options_are_the_config_fields():
+    """`fillmass synth` repeats SynthConfig's fields (for a light CLI import): same names, types
+    and defaults, all but the id of the first recording."""
+    from dataclasses import fields
+
+    from fusion.cli import Synth
+
+    cli = {f.name: f for f in fields(Synth)}
+    for f in fields(SynthConfig):
+        if f.name == "first_id":
+            continue
+        assert f.name in cli, f.name
+        assert cli[f.name].default == f.default and str(cli[f.name].type) == str(f.type), f.name
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_failing_recording_is_named_and_stops_the_set(tmp_path, workers):
     config = SynthConfig(n=2, seed=5, n_frames=1, scale=0.25, audio_duration=(0.1, 0.2))  # too short

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from dataclasses import replace
 
 import numpy as np
@@ -128,13 +127,8 @@ def test_filling_by_volume_for_every_family():
             assert inset.is_volume and 0.9 * m.volume < inset.volume < m.volume
 
 
-def test_presets_match_the_ccm_annotation(shared_data):
-    rows = list(csv.DictReader(open(shared_data / "ccm_annotations" / "ccm_train_annotation.csv")))
-    seen = {}
-    for r in rows:
-        seen.setdefault(int(r["container id"]), r)
-    assert sorted(seen) == list(range(1, 10))
-    for cid, r in seen.items():
+def test_presets_match_the_ccm_annotation(ccm_train_containers):
+    for cid, r in ccm_train_containers.items():
         c = ccm_container(cid)
         assert c.width_top * 1000 == pytest.approx(float(r["width at the top"]), abs=1e-9)
         assert c.width_bottom * 1000 == pytest.approx(float(r["width at the bottom"]), abs=1e-9)
@@ -145,7 +139,7 @@ def test_presets_match_the_ccm_annotation(shared_data):
             assert float(r["depth"]) == -1 and c.depth is None
         ann = float(r["container capacity"]) * 1e-6
         assert c.capacity == pytest.approx(ann, rel=0.03), (cid, c.capacity * 1e6, ann * 1e6)
-    kinds = {cid: ccm_container(cid).kind for cid in seen}
+    kinds = {cid: ccm_container(cid).kind for cid in ccm_train_containers}
     assert kinds == {1: "cup", 2: "cup", 3: "cup", 4: "glass", 5: "stemmed", 6: "stemmed",
                      7: "box", 8: "box", 9: "box"}
     assert ccm_container(3).transparent and not ccm_container(1).transparent
