@@ -228,7 +228,7 @@ def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) 
                     m = fr.mask(imager, amodal=amodal)
                     tag = "amodal" if amodal else "visible"
                     cv2.imwrite(str(out / "masks" / f"{view}_{imager}_{tag}_{fr.frame:04d}.png"),
-                                m.astype(np.uint8) * 255)
+                                m.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_BILEVEL, 1])  # 1-bit PNG
     d.container.solid_mesh().export(out / "container_solid.ply")
     d.container.cavity_mesh().export(out / "container_cavity.ply")
     fill = d.container.filling_mesh(scene.filling_fraction)
@@ -320,6 +320,24 @@ def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int)
     return _annotation_row(rid_int, d, scene), seconds
 
 
+def _init_worker() -> None:
+    """A worker process: one ray-casting thread (the processes share the cores), and a heap
+    that keeps what it frees. A recording allocates and frees image-sized arrays (1-11 MB)
+    hundreds of times; glibc returns such blocks to the system and faults fresh zeroed pages
+    in on the next one, ~7 % of a recording's time here. The cost: the worker keeps its peak
+    memory (~1.5 GB) until it ends."""
+    set_ray_casting_threads(1)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:  # not glibc: its own allocator
+        return
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    libc.mallopt(M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest: blocks below it come from the heap
+    libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)  # and the heap's top stays mapped
+
+
 def synthesize_recordings(out: str | Path, config: SynthConfig = SynthConfig(), *, progress: bool = True,
                           workers: int = 2) -> list[dict]:
     """Write ``config.n`` synthetic recordings to ``out`` (CCM 2021 layout).
@@ -404,8 +422,7 @@ def _run_set(out: Path, config: SynthConfig, workers: int, finished, failed) -> 
 
         # spawn: Open3D and torch hold threads that a fork would copy mid-state.
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=set_ray_casting_threads,
-                                 initargs=(1,)) as ex:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
             futures = {ex.submit(_synthesize_one, out, config, k, 1): k for k in range(config.n)}
             try:
                 for fut in as_completed(futures):

@@ -40,7 +40,7 @@ import open3d as o3d
 from calib.camera import Camera, Rig, View
 
 from .scene import D435_PROJECTOR_OFFSET, Scene, SceneObject, rig_for_scene
-from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range, projector_dots
+from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range
 
 __all__ = [
     "RenderedFrame",
@@ -144,6 +144,7 @@ class _Geometry:
         for g, i in self.gid_to_obj.items():
             lut[g] = i
         self._lut = lut
+        self._surface_table = None
         if self.objects:  # Open3D builds the BVH on the first query: now, before any thread
             self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
 
@@ -155,20 +156,25 @@ class _Geometry:
             self.vertex_normals[i] = np.ascontiguousarray(vn[np.asarray(self.faces[i])].reshape(-1, 9))
         return self.vertex_normals[i]
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> _Hits:
-        if len(dirs) == 0 or not self.objects:
-            n = len(dirs)
-            return _Hits(np.full(n, np.inf), np.full(n, -1, np.int32), np.zeros(n, np.int64),
+    def surface_table(self) -> "_SurfaceTable":
+        if self._surface_table is None:
+            self._surface_table = _SurfaceTable(self)
+        return self._surface_table
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray) -> _Hits:
+        """Cast rays ``dirs[idx]`` ((n, 3) float32 unit directions, (m,) int) from ``origin``
+        (3,) float32."""
+        from recon import _kernels
+
+        idx = np.asarray(idx, np.int64)
+        if len(idx) == 0 or not self.objects:
+            n = len(idx)
+            return _Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.intp), np.zeros(n, np.uint32),
                          np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32))
-        rays = np.empty((len(dirs), 6), np.float32)
-        rays[:, :3] = origins
-        rays[:, 3:] = dirs
+        rays = _kernels.rays_of(origin, dirs, idx)
         r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_CAST_THREADS[0])
-        t = r["t_hit"].numpy()
-        gid = r["geometry_ids"].numpy()
-        # Misses carry INVALID_ID (2^32 - 1): clamp them onto the table's last entry (-1).
-        obj = self._lut[np.minimum(gid, np.uint32(len(self._lut) - 1))]
-        return _Hits(t, obj, r["primitive_ids"].numpy(), r["primitive_uvs"].numpy(),
+        obj = _kernels.objects_of(r["geometry_ids"].numpy(), self._lut)
+        return _Hits(r["t_hit"].numpy(), obj, r["primitive_ids"].numpy(), r["primitive_uvs"].numpy(),
                      r["primitive_normals"].numpy())
 
 
@@ -217,6 +223,15 @@ def _projected_points(cam: Camera, corners: np.ndarray) -> np.ndarray | None:
 
 def _in_front(cam: Camera, corners: np.ndarray) -> bool:
     return bool(np.all(cam.to_camera(corners)[:, 2] >= _NEAR))
+
+
+def _flat_nonzero(mask: np.ndarray) -> np.ndarray:
+    """Flat indices of the nonzero pixels of ``mask`` (h, w) uint8, searched only within the
+    rows of their bounding box (a region of interest is a small part of the image)."""
+    import cv2
+
+    _, y, _, n = cv2.boundingRect(mask)
+    return np.flatnonzero(mask[y : y + n].ravel()) + y * mask.shape[1]
 
 
 def _fill_hull(mask: np.ndarray, uv: np.ndarray, pad: float) -> None:
@@ -371,111 +386,58 @@ class _Frame:
 # -- shading ----------------------------------------------------------------------------------
 
 
-def _hash01(cells: np.ndarray) -> np.ndarray:
-    """Deterministic pseudo-random value in [0, 1) per integer cell ``(n, 3)``."""
-    c = cells.astype(np.int64)
-    h = (c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791)
-    h = (h ^ (h >> 13)) * 1274126177
-    return ((h ^ (h >> 16)) & 0xFFFF).astype(np.float32) / 65536.0
+class _SurfaceTable:
+    """The surfaces of a geometry's objects as arrays, for ``_kernels.shade_hits``."""
+
+    def __init__(self, geom: _Geometry):
+        from recon import _kernels
+
+        objs = geom.objects
+        k = len(objs)
+        sf = [o.surface for o in objs]
+        self.smooth = np.array([s.smooth for s in sf], bool)
+        tables = [geom.smooth_normals(i) if s.smooth else np.zeros((0, 9), np.float32) for i, s in enumerate(sf)]
+        self.face_offset = np.cumsum([0] + [len(t) for t in tables[:-1]]).astype(np.int64)
+        self.corner_normals = np.ascontiguousarray(np.vstack(tables) if k else np.zeros((0, 9), np.float32))
+        codes = {"grain": _kernels.GRAIN, "stripes": _kernels.STRIPES, "blobs": _kernels.BLOBS}
+        self.tex = np.array([codes[s.texture] if s.texture != "plain" and s.texture_colors else _kernels.PLAIN
+                             for s in sf], np.int8)
+        self.tex_scale = np.array([s.texture_scale for s in sf], np.float32)
+        self.color = np.array([s.color for s in sf], np.float32).reshape(k, 3)
+        self.ir_albedo = np.array([s.ir_albedo for s in sf], np.float32)
+        self.tex_colors = np.zeros((k, 2, 3), np.float32)
+        self.n_colors = np.array([len(s.texture_colors) for s in sf], np.int64)
+        for i, s in enumerate(sf):
+            for j, c in enumerate(s.texture_colors[:2]):
+                self.tex_colors[i, j] = c
+        # Textures live in the object's frame (static objects: the world's).
+        self.to_object = np.array([T[:3] for T in geom.from_world], np.float32).reshape(k, 3, 4)
+        self.textured_frame = np.array([not np.array_equal(T, np.eye(4)) for T in geom.from_world], bool)
+
+    def arrays(self) -> tuple:
+        return (self.smooth, self.corner_normals, self.face_offset, self.tex, self.tex_scale, self.color,
+                self.ir_albedo, self.tex_colors, self.n_colors, self.to_object, self.textured_frame)
 
 
-def _pattern(surface, q: np.ndarray) -> np.ndarray | None:
-    """Weight in [0, 1] of the second texture colour at texture points ``q`` (n, 3), m."""
-    s = surface.texture_scale
-    if surface.texture == "plain" or not surface.texture_colors:
-        return None
-    if surface.texture == "grain":
-        return _hash01(np.floor(q / s))
-    if surface.texture == "stripes":
-        a = np.sin(2 * np.pi * q[:, 0] / s) > 0.55
-        b = np.sin(2 * np.pi * (q[:, 2] + q[:, 1]) / s) > 0.55
-        return (0.6 * a + 0.6 * b).clip(0, 1).astype(np.float32)
-    # blobs: a few incommensurate sinusoids thresholded into patches
-    f = (np.sin(2 * np.pi * q[:, 0] / s + 1.7 * np.sin(2 * np.pi * q[:, 1] / (1.9 * s)))
-         + np.sin(2 * np.pi * q[:, 1] / (1.3 * s) + 1.3 * np.sin(2 * np.pi * q[:, 2] / (1.7 * s)))
-         + np.sin(2 * np.pi * q[:, 2] / (0.9 * s) + 1.1 * np.sin(2 * np.pi * q[:, 0] / (2.3 * s))))
-    return np.clip((f - 0.3) * 2.0, 0, 1).astype(np.float32)
-
-
-_LUM = np.array([0.3, 0.55, 0.15], np.float32)
-
-
-def _albedo(surface, q: np.ndarray, kind: Literal["rgb", "ir"]) -> np.ndarray:
-    base = np.asarray(surface.color, np.float32)
-    w = _pattern(surface, q)
-    if w is None:
-        if kind == "rgb":
-            return np.broadcast_to(base, (len(q), 3)).copy()
-        return np.full(len(q), surface.ir_albedo, np.float32)
-    cols = [np.asarray(c, np.float32) for c in surface.texture_colors]
-    w2 = _pattern(surface, q * np.float32(1.7) + np.float32(0.13)) if len(cols) > 1 else None
-    if kind == "rgb":
-        out = base[None, :] + (cols[0] - base)[None, :] * w[:, None]
-        if w2 is not None:  # second patch colour on a second, finer pattern
-            w2 = np.float32(0.7) * w2
-            out += (cols[1][None, :] - out) * w2[:, None]
-        return out
-    # Prints and weaves show in IR with the contrast of their visible luminance, halved (dyes
-    # differ less at 850 nm): the same mix as above, on luminances.
-    lb = float(base @ _LUM)
-    lum = lb + (float(cols[0] @ _LUM) - lb) * w
-    if w2 is not None:
-        lum += (float(cols[1] @ _LUM) - lum) * (np.float32(0.7) * w2)
-    ratio = np.float32(0.5) + np.float32(0.5 / max(lb, 1e-3)) * lum
-    return (np.float32(surface.ir_albedo) * ratio).astype(np.float32)
+_LUM = np.array([0.3, 0.55, 0.15], np.float32)  # rgb luminance weights
 
 
 class _Shader:
+    """Light of the scene and the view's IR projector, for ``_kernels.shade_hits``."""
+
     def __init__(self, scene: Scene, sensor: SensorConfig, projector_w2p: np.ndarray):
+        from .sensor import _dot_table
+
         self.light = scene.light_direction.astype(np.float64)
         self.ambient = scene.ambient
         self.sensor = sensor
-        self.w2p = projector_w2p
         # The projector's centre in the world, for its incidence on the surfaces.
-        self.projector_centre = (-projector_w2p[:3, :3].T @ projector_w2p[:3, 3]).astype(np.float32)
-
-    def shade(self, kind, surfaces, obj, p, q, n, d) -> np.ndarray:
-        """Radiance of opaque hits: (m, 3) linear rgb or (m,) IR in [0, ~1]."""
-        m = len(p)
-        if m == 0:
-            return np.zeros((m, 3) if kind == "rgb" else m, np.float32)
-        p = p.astype(np.float32, copy=False)
-        q = q.astype(np.float32, copy=False)
-        n = n.astype(np.float32, copy=False)
-        # Light falls on the side facing the camera (a closed mesh's back faces are never seen).
-        lam = np.clip(_dot(n, self.light.astype(np.float32)), 0.0, None)
-        # Plain surfaces take their colour from a table lookup; textured ones are evaluated on
-        # their own pixels only.
-        if kind == "rgb":
-            table = np.array([sf.color for sf in surfaces] + [(0, 0, 0)], np.float32)
-        else:
-            table = np.array([sf.ir_albedo for sf in surfaces] + [0], np.float32)
-        alb = table[obj]
-        textured = [i for i, sf in enumerate(surfaces) if sf.texture != "plain" and sf.texture_colors]
-        if textured:
-            present = np.bincount(obj, minlength=len(surfaces))
-            for i in textured:
-                if present[i] == 0:
-                    continue
-                ii = np.flatnonzero(obj == i) if present[i] < m else slice(None)
-                alb[ii] = _albedo(surfaces[i], q[ii], kind)
-        if kind == "rgb":
-            out = alb * (np.float32(self.ambient) + np.float32(1 - self.ambient) * lam)[:, None]
-        else:
-            out = alb
-        if kind == "rgb":
-            return out
-        cfg = self.sensor
-        pp = _apply(self.w2p, p)
-        z = pp[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dots = projector_dots(pp[:, 0] / z, pp[:, 1] / z)
-            r2 = _dot(pp, pp)
-            # The projector's rotation keeps dot products: n_p . p_p = n . (p - c).
-            cos_p = np.clip((_dot(n, self.projector_centre) - _dot(n, p)) / np.sqrt(r2), 0.0, None)
-            irr = np.float32(cfg.projector_power) * dots * cos_p / np.maximum(r2, np.float32(1e-4))
-        irr[~(z > 0)] = 0
-        return out * (np.float32(cfg.ir_ambient) * (np.float32(0.55) + np.float32(0.45) * lam) + irr)
+        centre = -projector_w2p[:3, :3].T @ projector_w2p[:3, 3]
+        img, x0, y0, res = _dot_table()
+        f32 = np.float32
+        self.arrays = (_LUM, self.light.astype(np.float32), f32(self.ambient),
+                       np.ascontiguousarray(projector_w2p[:3], np.float32), centre.astype(np.float32),
+                       f32(sensor.projector_power), f32(sensor.ir_ambient), img, f32(x0), f32(y0), f32(1 / res))
 
 
 _GAMMA_STEPS = 4096
@@ -518,7 +480,7 @@ class _Imager:
         origin32 = self.origin.astype(np.float32)
         for a in range(0, self.n, _STATIC_BLOCK):
             b = min(a + _STATIC_BLOCK, self.n)
-            hits = static.cast(origin32, self.dirs[a:b])
+            hits = static.cast(origin32, self.dirs, np.arange(a, b))
             self.t_static[a:b] = hits.t
             self.color_static[a:b] = self._shade_hits(static, hits, np.arange(a, b))
         self._prev = None
@@ -529,61 +491,17 @@ class _Imager:
         self._enc, self._gain = enc, gain
 
     def _shade_hits(self, geom: _Geometry, hits: _Hits, idx) -> np.ndarray:
-        """Shade the opaque hits of rays ``idx`` (pixel indices; hits aligned with them)."""
-        m = len(idx)
-        out = np.zeros((m, 3) if self.kind == "rgb" else m, np.float32)
-        ok = np.flatnonzero(hits.obj >= 0)
-        if ok.size == 0:
-            return out
-        full = ok.size == m
-        d = (self.dirs if m == self.n else self.dirs[idx]) if full else self.dirs[idx[ok]]
-        t = hits.t if full else hits.t[ok]
-        obj = hits.obj if full else hits.obj[ok]
-        p = self.origin.astype(np.float32) + d * t.astype(np.float32)[:, None]
-        n = self._normals(geom, hits, None if full else ok, obj)
-        # Face the viewer.
-        flip = _dot(n, d) > 0
-        n[flip] *= -1
-        q = p  # texture coordinates: the object's frame (only textured surfaces read them)
-        for i, T in enumerate(geom.from_world):
-            sf = geom.objects[i].surface
-            if sf.texture == "plain" or not sf.texture_colors or np.array_equal(T, np.eye(4)):
-                continue
-            if len(geom.objects) == 1:
-                q = _apply(T, p)
-                break
-            sel = np.flatnonzero(obj == i)
-            if sel.size:
-                if q is p:
-                    q = p.copy()
-                q[sel] = _apply(T, p[sel])
-        surfaces = [o.surface for o in geom.objects]
-        res = self.shader.shade(self.kind, surfaces, obj, p, q, n, d)
-        if full:
-            return res
-        out[ok] = res
-        return out
+        """Shade the opaque hits of rays ``idx`` (pixel indices; hits aligned with them): (m, 3)
+        linear rgb or (m,) IR, 0 where nothing was hit."""
+        from recon import _kernels
 
-    def _normals(self, geom: _Geometry, hits: _Hits, ok, obj) -> np.ndarray:
-        """Face normals, or interpolated vertex normals on smooth surfaces; float32 (n, 3)."""
-        n = np.array(hits.normal if ok is None else hits.normal[ok], dtype=np.float32)
-        smooth = [i for i, o in enumerate(geom.objects) if o.surface.smooth]
-        if not smooth:
-            return n
-        prim = hits.prim if ok is None else hits.prim[ok]
-        uv = hits.uv if ok is None else hits.uv[ok]
-        for i in smooth:
-            s = np.flatnonzero(obj == i)
-            if s.size == 0:
-                continue
-            g = geom.smooth_normals(i)[prim[s].astype(np.intp)]
-            u, v = uv[s, 0:1], uv[s, 1:2]
-            n0 = g[:, 0:3]
-            nn = n0 + (g[:, 3:6] - n0) * u
-            nn += (g[:, 6:9] - n0) * v
-            nn *= (1 / np.maximum(np.sqrt(_dot(nn, nn)), np.float32(1e-12)))[:, None]
-            n[s] = nn
-        return n
+        rgb = self.kind == "rgb"
+        out = np.empty((len(idx), 3 if rgb else 1), np.float32)
+        _kernels.shade_hits(out, rgb, self.origin.astype(np.float32), self.dirs, np.asarray(idx, np.int64),
+                            hits.t.astype(np.float32, copy=False), np.asarray(hits.obj, np.intp),
+                            np.asarray(hits.prim, np.uint32), hits.uv, hits.normal,
+                            *geom.surface_table().arrays(), *self.shader.arrays)
+        return out if rgb else out[:, 0]
 
     def roi(self, fr: _Frame) -> np.ndarray:
         """Pixels (flat indices) whose rays may meet a moving part at this frame.
@@ -662,7 +580,7 @@ class _Imager:
             a1, b1 = min(v0 + m.shape[0], self.h), min(u0 + m.shape[1], self.w)
             if a0 < a1 and b0 < b1:
                 mask[a0:a1, b0:b1] |= m[a0 - v0 : a1 - v0, b0 - u0 : b1 - u0]
-        return np.flatnonzero(mask.ravel())
+        return _flat_nonzero(mask)
 
     def _hull_roi(self, uvs) -> np.ndarray:
         pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)  # edges bow under distortion
@@ -670,7 +588,7 @@ class _Imager:
         for uv in uvs.values():
             if uv is not None:
                 _fill_hull(allm, uv, pad)
-        return np.flatnonzero(allm.ravel())
+        return _flat_nonzero(allm)
 
     def trace(self, fr: _Frame, idx: np.ndarray, rim_cos: float):
         """Follow rays ``idx`` through the moving parts.
@@ -700,7 +618,7 @@ class _Imager:
         tints = np.sqrt(np.array([o.surface.color for o in att] + [(1, 1, 1)], np.float32))
         origin32 = self.origin.astype(np.float32)
         geom = fr.geometry
-        h0 = geom.cast(origin32, self.dirs[idx])
+        h0 = geom.cast(origin32, self.dirs, idx)
         met = h0.obj >= 0
         self._silhouette = idx[met]
         self._silhouette_obj = h0.obj[met]
@@ -787,8 +705,7 @@ class _Imager:
                 if nxt <= stage:  # water behind water cannot happen; stop rather than loop
                     term_static[rays] = True
                     continue
-                dr = self.dirs[pix[rays]]
-                groups.append((nxt, rays, fr.stages[nxt].cast(origin32, dr)))
+                groups.append((nxt, rays, fr.stages[nxt].cast(origin32, self.dirs, pix[rays])))
         s = np.flatnonzero(term_static)
         if s.size:
             C[s] += T[s] * self.color_static[pix[s]]
@@ -830,7 +747,7 @@ class _Imager:
                         _fill_hull(hull, uv, 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0))
                 ask = ask[hull.reshape(-1)[ask] > 0]
             if ask.size and fr.container.objects:
-                hc = fr.container.cast(self.origin.astype(np.float32), self.dirs[ask])
+                hc = fr.container.cast(self.origin.astype(np.float32), self.dirs, ask)
                 amodal[ask[hc.obj >= 0]] = True
         self._prev = (fr.index, self._silhouette, self._prev_uv, self._silhouette_obj)
         return img, role, amodal, sensed, through, idx
@@ -978,10 +895,11 @@ class ViewRenderer:
             depth = align_depth(depth, im1.cam, imc.cam, depth_unit=cfg.depth_unit,
                                 same_surface=cfg.edge_jump)
 
+        from recon import _kernels
+
         def finish(img, im, sigma):
-            noisy = img.reshape(-1) + self.pool.int_normal(img.size, sigma)
-            shape = (im.h, im.w, 3) if im.kind == "rgb" else (im.h, im.w)
-            return np.clip(noisy, 0, 255).astype(np.uint8).reshape(shape)
+            noisy = _kernels.add_noise_u8(img.reshape(-1), self.pool.int_normal(img.size, sigma))
+            return noisy.reshape((im.h, im.w, 3) if im.kind == "rgb" else (im.h, im.w))
 
         for key, img, im, sigma in (("rgb", imgc, imc, cfg.rgb_noise), ("ir1", img1, im1, cfg.ir_noise),
                                     ("ir2", img2, im2, cfg.ir_noise)):

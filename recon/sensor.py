@@ -193,40 +193,24 @@ def depth_from_range(
     depth : (h, w) uint16
         Depth in units of ``config.depth_unit`` (mm); 0 = invalid.
     """
-    z = np.asarray(z, dtype=np.float32)
-    h, w = z.shape
-    n = h * w
-    ok = np.isfinite(z) & (z >= config.min_depth) & (z <= config.max_depth)
-    if invalid is not None:
-        ok &= ~invalid
-    zz = np.where(ok, z, np.float32(np.inf))
-
-    # Far side of depth edges: the nearest 4-neighbour much closer than the pixel itself.
     import cv2
 
+    from recon import _kernels
+
+    z = np.asarray(z, dtype=np.float32)
+    h, w = z.shape
+    inv = np.zeros((h, w), bool) if invalid is None else np.asarray(invalid, bool)
+    zz = _kernels.valid_depth(z, inv, np.float32(config.min_depth), np.float32(config.max_depth))
+    # Far side of depth edges: the nearest 4-neighbour much closer than the pixel itself.
     cross = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.uint8)
     nb = cv2.erode(zz, cross, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
-    edge = ok & (nb < zz * np.float32(1 - config.edge_jump))
-    zz = zz.ravel()
-    ok = ok.ravel()
-    ei = np.flatnonzero(edge.ravel())
-    if ei.size:
-        u = pool.uniform(ei.size)
-        fly = u < config.flying
-        bad = (u >= config.flying) & (u < config.flying + config.edge_invalid)
-        a = pool.uniform(ei.size)
-        near = nb.ravel()[ei]
-        zz[ei[fly]] = near[fly] + a[fly] * (zz[ei[fly]] - near[fly])
-        ok[ei[bad]] = False
-
-    fb = np.float32(focal * config.baseline)
-    disparity = fb / zz + np.float32(config.subpixel) * pool.normal(n)
-    ok &= disparity > 0
-    ok &= pool.uniform(n) >= config.dropout
-    with np.errstate(divide="ignore", invalid="ignore"):
-        counts = np.rint(fb / disparity / np.float32(config.depth_unit))
-    counts = np.where(ok, np.clip(counts, 1, 65535), 0)
-    return counts.astype(np.uint16).reshape(h, w)
+    edges = _kernels.depth_edges(zz, nb, np.float32(1 - config.edge_jump))
+    u_edge = pool.uniform(edges.size)
+    a_edge = pool.uniform(edges.size)
+    f32 = np.float32
+    return _kernels.depth_counts(zz, nb, edges, u_edge, a_edge, f32(config.flying), f32(config.edge_invalid),
+                                 f32(focal * config.baseline), f32(config.subpixel), pool.normal(h * w),
+                                 pool.uniform(h * w), f32(config.dropout), f32(config.depth_unit))
 
 
 _ALIGN_RAYS: dict = {}
@@ -308,126 +292,29 @@ def align_depth(depth: np.ndarray, src: Camera, dst: Camera, *, depth_unit: floa
     if depth.shape != (src.height, src.width):
         raise ValueError(f"depth of shape {depth.shape} does not match the {src.width}x{src.height} "
                          f"source imager")
-    import cv2
+    from recon import _kernels
 
     a, b = _aligned_rays(src, dst)
     flat = depth.reshape(-1)
     w, h = dst.width, dst.height
     # A point projected at (u, v) lies within one pixel (in x and in y) of the centres of pixels
     # floor(u) and floor(u) + 1 (centres at integer coordinates), likewise in v: it goes to
-    # cell (floor u, floor v). Cells span -2..w and -2..h: -1 holds points that reach pixel 0,
-    # -2 and w (h) are bins for everything outside. Flat, row-major, rows of W cells.
-    W = w + 3
-    # Z-buffer per cell on one int64 key: the depth's float32 bits (positive floats order like
-    # their bits) above the point's offset in its cell, u - floor(u) and v - floor(v) in 1/256
-    # pixel (two points share a cell only where one hides the other).
-    keys = np.full((h + 3) * W, _EMPTY_CELL, np.int64)
-    step = _ALIGN_BLOCK  # blocks that stay in cache (whole-image temporaries do not)
-    for s0 in range(0, flat.size, step):
-        sl = slice(s0, s0 + step)
-        cell, key = _project_to_cells(flat[sl], a[:, sl], b, dst, depth_unit, W)
-        np.minimum.at(keys, cell, key)
-
-    # Pixel (x, y) is cell (x + 2, y + 2); its candidates are that cell and the ones to its
-    # left, above and above-left (flat offsets 0, 1, W, W + 1), whose points lie at
-    # (du - ox, dv - oy) from its centre. Output rows of W: the last 3 columns are discarded.
-    out = np.empty(h * W, np.float32)
-    rows = max(1, step // W)
-    m = rows * W
-    best_d, zmin, d, e = (np.empty(m, np.float32) for _ in range(4))
-    take, closer = np.empty(m, bool), np.empty(m, bool)
-    full = np.float32(256)
-    grow = np.float32(1 + same_surface)
-    for r0 in range(0, h, rows):
-        n = (min(r0 + rows, h) - r0) * W
-        k0 = r0 * W + W + 1  # the first candidate cell (above-left of the block's first pixel)
-        kb = keys[k0 : k0 + n + W + 1]
-        zr = (kb >> 32).astype(np.int32).view(np.float32)
-        ur = ((kb >> 8) & 255).astype(np.float32)  # in 1/256 pixel, from the bin's corner
-        vr = (kb & 255).astype(np.float32)
-        ur += np.float32(0.5)
-        vr += np.float32(0.5)
-        cands = []
-        for oy in (0, 1):
-            for ox in (0, 1):
-                c0 = W + 1 - ox - oy * W
-                cands.append((zr[c0 : c0 + n], ur[c0 : c0 + n], vr[c0 : c0 + n], ox, oy))
-        best_z = out[r0 * W : r0 * W + n]
-        bd, zm, dd, ee, tk, cl = best_d[:n], zmin[:n], d[:n], e[:n], take[:n], closer[:n]
-        np.minimum(cands[0][0], cands[1][0], out=zm)
-        np.minimum(zm, cands[2][0], out=zm)
-        np.minimum(zm, cands[3][0], out=zm)
-        zm *= grow  # the farthest depth of the nearest surface
-        best_z.fill(np.inf)
-        bd.fill(np.inf)
-        for zk, uk, vk, ox, oy in cands:
-            if ox:
-                np.subtract(uk, full, out=ee)
-                np.multiply(ee, ee, out=dd)
-            else:
-                np.multiply(uk, uk, out=dd)
-            if oy:
-                np.subtract(vk, full, out=ee)
-                np.multiply(ee, ee, out=ee)
-            else:
-                np.multiply(vk, vk, out=ee)
-            dd += ee
-            np.less_equal(zk, zm, out=tk)
-            np.less(dd, bd, out=cl)
-            tk &= cl
-            # OpenCV's masked copy is SIMD; numpy's (copyto, where, putmask) branches per element.
-            m8 = tk.view(np.uint8)
-            cv2.copyTo(zk, m8, best_z)
-            cv2.copyTo(dd, m8, bd)
-    out *= np.float32(1 / depth_unit)
-    np.rint(out, out=out)
-    out[~(out <= 65535)] = 0  # inf: nothing landed
-    np.maximum(out, 1, where=out > 0, out=out)  # 1 count is the least valid depth
-    return out.reshape(h, W)[:, :w].astype(np.uint16)
-
-
-_ALIGN_BLOCK = 1 << 15  # points per block of align_depth: its temporaries fit a 2 MB cache
-_EMPTY_CELL = (int(np.float32(np.inf).view(np.int32)) << 32) | 0xFFFF  # depth inf
-
-
-def _project_to_cells(counts, a, b, dst: Camera, depth_unit: float, W: int):
-    """Flat cells and z-buffer keys of source pixels (see :func:`align_depth`); invalid pixels
-    (0, or behind ``dst``) get depth inf."""
-    z = counts.astype(np.float32) * np.float32(depth_unit)
-    Z = z * a[2] + b[2]
-    Z[(counts == 0) | ~(Z > 1e-6)] = np.inf
-    inv = np.float32(1) / Z
-    x = (z * a[0] + b[0]) * inv
-    y = (z * a[1] + b[1]) * inv
-    w, h = dst.width, dst.height
+    # cell (floor u, floor v), whose z-buffer keeps the nearest point (two points share a cell
+    # only where one hides the other) and its offset in the cell. Pixel (x, y) then chooses among
+    # cells (x - 1..x, y - 1..y).
     if dst.intrinsics.has_distortion:
-        uv = dst.intrinsics.normalised_to_pixels(np.column_stack([x, y]))
-        u, v = uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32)
+        z = flat.astype(np.float32) * np.float32(depth_unit)
+        Z = z * a[2] + b[2]
+        Z[(flat == 0) | ~(Z > 1e-6)] = np.inf
+        x, y = (z * a[0] + b[0]) / Z, (z * a[1] + b[1]) / Z
+        uv = dst.intrinsics.normalised_to_pixels(np.column_stack([x, y])).astype(np.float32)
+        u, v = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
     else:
-        K = dst.K
-        u = np.float32(K[0, 0]) * x + np.float32(K[0, 2])
-        if K[0, 1] != 0:
-            u += np.float32(K[0, 1]) * y
-        v = np.float32(K[1, 1]) * y + np.float32(K[1, 2])
-    fu = np.floor(u)
-    fv = np.floor(v)
-    u -= fu
-    v -= fv
-    u *= np.float32(256)
-    v *= np.float32(256)
-    sub = u.astype(np.int32)
-    sub <<= 8
-    sub |= v.astype(np.int32)
-    key = Z.view(np.int32).astype(np.int64)
-    key <<= 32
-    key |= sub
-    np.clip(fu, -2, w, out=fu)
-    np.clip(fv, -2, h, out=fv)
-    fv += 2
-    fv *= np.float32(W)
-    fv += fu
-    fv += 2
-    return fv.astype(np.intp), key
+        K = dst.K.astype(np.float32)
+        Z, u, v = _kernels.align_project_pinhole(np.ascontiguousarray(flat), a, b, np.float32(depth_unit),
+                                                 K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2])
+    zbuf, sub = _kernels.align_splat(Z, u, v, w, h)
+    return _kernels.align_resolve(zbuf, sub, w, h, np.float32(1 + same_surface), np.float32(1 / depth_unit))
 
 
 @lru_cache(maxsize=1)
@@ -466,15 +353,10 @@ def projector_dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     dots : (n,) float32
         In [0, 1]; 0 outside the projector's field of view.
     """
+    from recon import _kernels
+
     img, x0, y0, res = _dot_table()
-    h, w = img.shape
     with np.errstate(invalid="ignore"):
-        fx = (np.asarray(x, np.float32) - np.float32(x0)) * np.float32(1 / res) + np.float32(0.5)
-        fy = (np.asarray(y, np.float32) - np.float32(y0)) * np.float32(1 / res) + np.float32(0.5)
-        inside = (fx >= 0) & (fx < w) & (fy >= 0) & (fy < h)
-        fx[~inside] = 0
-        fy[~inside] = 0
-    flat = fy.astype(np.int32) * np.int32(w) + fx.astype(np.int32)
-    out = img.reshape(-1)[flat]
-    out[~inside] = 0
-    return out
+        x = np.ascontiguousarray(x, np.float32).reshape(-1)
+        y = np.ascontiguousarray(y, np.float32).reshape(-1)
+    return _kernels.projector_dots(img, np.float32(x0), np.float32(y0), np.float32(1 / res), x, y)

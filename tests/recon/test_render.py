@@ -375,6 +375,52 @@ def test_lambert_shading_of_a_plain_wall(ccm_rig):
     assert np.abs(fr.rgb.reshape(-1, 3).mean(axis=0) - expected).max() < 2.0
 
 
+def blobs(q: np.ndarray, s: float) -> np.ndarray:
+    """The blob texture's weight at points ``q`` (n, 3), in float64 (the oracle of the
+    renderer's compiled float32 one)."""
+    tp = 2 * np.pi
+    f = (np.sin(tp * q[:, 0] / s + 1.7 * np.sin(tp * q[:, 1] / (1.9 * s)))
+         + np.sin(tp * q[:, 1] / (1.3 * s) + 1.3 * np.sin(tp * q[:, 2] / (1.7 * s)))
+         + np.sin(tp * q[:, 2] / (0.9 * s) + 1.1 * np.sin(tp * q[:, 0] / (2.3 * s))))
+    return np.clip((f - 0.3) * 2, 0, 1)
+
+
+def test_textured_wall_shows_its_pattern_where_each_ray_meets_it(ccm_rig):
+    view = small_view(ccm_rig["c1"], w=120, h=90)
+    cam = view.camera("rgb")
+    base, c0, c1, s = np.array([0.6, 0.5, 0.4]), np.array([0.1, 0.3, 0.8]), np.array([0.9, 0.2, 0.1]), 0.01
+    scene = plane_scene(cam, 0.8)
+    wall = replace(scene.objects[0], surface=Surface(tuple(base), 0.7, texture="blobs", texture_scale=s,
+                                                     texture_colors=(tuple(c0), tuple(c1))))
+    scene = replace(scene, objects=(wall, *scene.objects[1:]))
+    fr = render_view(scene, view, frame=0, rng=np.random.default_rng(0), sensor=SensorConfig(rgb_noise=0.0))
+    # Where each pixel's ray meets the wall (a plane 0.8 m in front of the camera, facing it).
+    origins, dirs = cam.pixel_rays()
+    n = -cam.R[2]
+    p0 = cam.center + 0.8 * cam.R[2]
+    t = ((p0 - origins) @ n) / (dirs @ n)
+    q = origins + dirs * t[:, None]
+    w1, w2 = blobs(q, s), 0.7 * blobs(q * 1.7 + 0.13, s)
+    albedo = base + (c0 - base) * w1[:, None]
+    albedo += (c1 - albedo) * w2[:, None]
+    lam = max(0.0, float(n @ scene.light_direction))
+    expected = 255 * (albedo * (scene.ambient + (1 - scene.ambient) * lam)) ** (1 / 2.2)
+    err = np.abs(fr.rgb.reshape(-1, 3) - expected)
+    assert np.std(w1) > 0.2 and np.std(w2) > 0.1  # the pattern varies across the image
+    # 8-bit rounding, the 4096-step gamma table (up to 1.5 levels in the darks) and float32.
+    assert np.percentile(err, 99.9) < 2.0 and err.max() < 3.0
+
+
+def test_compiled_sine_is_accurate_to_float32():
+    from recon import _kernels
+    import numba
+
+    x = np.concatenate([np.linspace(-2e4, 2e4, 400_001), np.random.default_rng(0).uniform(-7, 7, 100_000)])
+    x = x.astype(np.float32)
+    sin = numba.njit(lambda a: np.array([_kernels._sin(v) for v in a]))
+    assert np.abs(sin(x) - np.sin(x.astype(np.float64))).max() < 2.5e-7
+
+
 def test_random_rig_moves_posed_views_a_little(ccm_rig):
     from recon.scene import random_rig
 
