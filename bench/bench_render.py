@@ -123,9 +123,9 @@ def main(recordings: int = 4, frames: int = 10, seed: int = 0, calib: Path = DEF
     align = render.align_depth
     spent = {"wall": 0.0, "cpu": 0.0}
 
-    def counting_cast(self, origins, dirs):
-        rays["n"] += len(dirs)
-        return cast(self, origins, dirs)
+    def counting_cast(self, origin, dirs, idx, **kwargs):
+        rays["n"] += len(idx)  # rays traced (by Open3D or, for the room's boxes, in closed form)
+        return cast(self, origin, dirs, idx, **kwargs)
 
     def timed_align(*args, **kwargs):
         w, c = time.perf_counter(), time.process_time()

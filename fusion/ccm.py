@@ -254,7 +254,7 @@ class FrameSource:
             raise self._error(f"expected an 8-bit image, got {img.dtype}", path)
         if self.stream == "rgb":
             if img.ndim == 2:
-                return img if keep_grey else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+                return np.repeat(img[:, :, None], 3, axis=2)
             return cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2RGB)
         # IR: CCM stores the single IR channel as 3 equal channels.
         return img if img.ndim == 2 else np.ascontiguousarray(img[:, :, 0])

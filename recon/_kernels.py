@@ -268,9 +268,13 @@ def _patterns(code, s, q0, q1, q2, w):
     Loops of at most three independent sines: LLVM vectorises those (not a deeper nest).
     """
     if code == GRAIN:
+        # Cells centred on the multiples of s: a plane at a round coordinate (a floor at z =
+        # -0.76 m, s = 1 cm) lies mid-cell, not on a boundary where the last bit of a hit
+        # point decides the cell.
+        half = np.float32(0.5)
         for j in range(w.size):
-            w[j] = _hash01(np.int64(np.floor(q0[j] / s[j])), np.int64(np.floor(q1[j] / s[j])),
-                           np.int64(np.floor(q2[j] / s[j])))
+            w[j] = _hash01(np.int64(np.floor(q0[j] / s[j] + half)), np.int64(np.floor(q1[j] / s[j] + half)),
+                           np.int64(np.floor(q2[j] / s[j] + half)))
     elif code == STRIPES:  # a checked weave
         for j in range(w.size):
             a = np.float32(0.6) if _sin(_TWO_PI * q0[j] / s[j]) > np.float32(0.55) else np.float32(0)
@@ -475,3 +479,64 @@ def objects_of(geometry_ids, lut):
     for k in range(geometry_ids.size):
         out[k] = lut[min(np.int64(geometry_ids[k]), last)]
     return out
+
+
+@_jit
+def hit_boxes(origin, dirs, idx, lo, hi, box_object, t, obj, prim, uv, normal):
+    """Bring axis-aligned boxes into cast results: where ray ``dirs[idx[k]]`` from ``origin``
+    meets box ``b`` (corners ``lo[b]``, ``hi[b]``, (k, 3) float64) nearer than ``t[k]``, hit
+    ``k`` becomes that box's face: object ``box_object[b]``, its outward normal, primitive and
+    barycentric coordinates 0. A ray from inside a box meets its far side (as a triangle mesh's
+    back face would be met).
+
+    Slab test in float32, box after box over all rays (branch-free: vectorised).
+    """
+    m = idx.size
+    inv = np.empty((3, m), np.float32)
+    tiny = np.float32(1e-30)  # a ray parallel to an axis: a huge inverse (no 0 * inf)
+    for k in range(m):
+        for a in range(3):
+            d = dirs[idx[k], a]
+            inv[a, k] = np.float32(1) / (d if d != 0 else tiny)
+    best = t.copy()
+    which = np.full(m, -1, np.int32)
+    zero = np.float32(0)
+    for b in range(lo.shape[0]):
+        l0, l1, l2 = np.float32(lo[b, 0] - origin[0]), np.float32(lo[b, 1] - origin[1]), np.float32(lo[b, 2] - origin[2])
+        h0, h1, h2 = np.float32(hi[b, 0] - origin[0]), np.float32(hi[b, 1] - origin[1]), np.float32(hi[b, 2] - origin[2])
+        for k in range(m):
+            t1, t2 = l0 * inv[0, k], h0 * inv[0, k]
+            t3, t4 = l1 * inv[1, k], h1 * inv[1, k]
+            t5, t6 = l2 * inv[2, k], h2 * inv[2, k]
+            tn = max(max(min(t1, t2), min(t3, t4)), min(t5, t6))
+            tf = min(min(max(t1, t2), max(t3, t4)), max(t5, t6))
+            th = tn if tn > zero else tf
+            ok = (tf >= max(tn, zero)) & (th < best[k])
+            best[k] = th if ok else best[k]
+            which[k] = b if ok else which[k]
+    for k in range(m):
+        b = which[k]
+        if b < 0:
+            continue
+        # The face hit: the last slab entered (from outside) or the first left (from inside).
+        tn, an, tf, af = -np.inf, 0, np.inf, 0
+        for a in range(3):
+            t1 = np.float32(lo[b, a] - origin[a]) * inv[a, k]
+            t2 = np.float32(hi[b, a] - origin[a]) * inv[a, k]
+            if min(t1, t2) > tn:
+                tn, an = min(t1, t2), a
+            if max(t1, t2) < tf:
+                tf, af = max(t1, t2), a
+        up = inv[an if tn > 0 else af, k] > 0
+        t[k] = best[k]
+        obj[k] = box_object[b]
+        prim[k] = 0
+        uv[k, 0] = 0
+        uv[k, 1] = 0
+        normal[k, 0] = 0
+        normal[k, 1] = 0
+        normal[k, 2] = 0
+        if tn > 0:  # entered: the face against the ray
+            normal[k, an] = -1 if up else 1
+        else:
+            normal[k, af] = 1 if up else -1

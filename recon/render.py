@@ -15,7 +15,8 @@ Speed: the static part (room, table, person) is cast and shaded once per imager;
 re-casts only the pixels that the moving parts (container, filling, hand, arm) may cover,
 against a small scene of those parts, and composites them over the static layer. Those pixels
 are the projected hulls of the parts' bounding boxes on a view's first frame, then the previous
-frame's silhouettes grown by the largest image motion of a box corner.
+frame's silhouettes grown by the largest image motion of a box corner. Shading, depth
+registration and the sensor model run as compiled per-pixel loops (``recon._kernels``, numba).
 
 Transparency: a ray meeting glass gets its Fresnel reflection and tint (front and back walls at
 the front's incidence) and goes on without the glass; water likewise, then only opaque parts
@@ -36,6 +37,7 @@ from typing import Literal
 
 import numpy as np
 import open3d as o3d
+import trimesh
 
 from calib.camera import Camera, Rig, View
 
@@ -117,11 +119,32 @@ class _Hits:
         self.t, self.obj, self.prim, self.uv, self.normal = t, obj, prim, uv, normal
 
 
+def _axis_aligned_boxes(mesh) -> np.ndarray | None:
+    """Corners ``(k, 2, 3)`` (low, high) of the axis-aligned boxes that ``mesh`` is made of, or
+    None if it is anything else."""
+    parts = mesh.split(only_watertight=False) if len(mesh.faces) > 12 else [mesh]
+    boxes = []
+    for p in parts:
+        lo, hi = p.bounds
+        corner = np.isclose(p.vertices, lo, rtol=0, atol=1e-9) | np.isclose(p.vertices, hi, rtol=0, atol=1e-9)
+        if (len(p.faces) != 12 or not np.all(corner) or np.any(hi - lo <= 0)
+                or not np.isclose(abs(p.volume), np.prod(hi - lo), rtol=1e-9)):
+            return None
+        boxes.append((lo, hi))
+    return np.array(boxes, np.float64).reshape(-1, 2, 3)
+
+
 class _Geometry:
-    """A ray-casting scene of some objects (world-frame vertices)."""
+    """A ray-casting scene of some objects (world-frame vertices).
+
+    With ``analytic_boxes``, objects made of axis-aligned boxes (walls, floor, table) with flat
+    shading are intersected in closed form instead of by Open3D: the room encloses the camera,
+    so every ray meets its boxes, and in a BVH those big overlapping boxes cost twice the rest
+    of the scene (a measured 134 ns a ray for the whole static scene, 55 without them).
+    """
 
     def __init__(self, objects: Sequence[SceneObject], vertices: Sequence[np.ndarray],
-                 to_world: Sequence[np.ndarray] | None = None):
+                 to_world: Sequence[np.ndarray] | None = None, *, analytic_boxes: bool = False):
         self.objects = list(objects)
         # Object-to-world transform of each object (identity for the static, world-frame ones):
         # textures and smooth normals live in the object's frame.
@@ -131,21 +154,31 @@ class _Geometry:
         self.gid_to_obj = {}
         self.faces = []
         self.vertex_normals = []
+        boxes, box_object = [], []
         for i, (obj, v) in enumerate(zip(objects, vertices)):
+            self.faces.append(obj.mesh.faces)
+            self.vertex_normals.append(None)
+            b = None
+            if analytic_boxes and not obj.surface.smooth and np.array_equal(self.to_world[i], np.eye(4)):
+                b = _axis_aligned_boxes(trimesh.Trimesh(v, obj.mesh.faces, process=False))
+            if b is not None:
+                boxes.append(b)
+                box_object += [i] * len(b)
+                continue
             f = np.ascontiguousarray(obj.mesh.faces, dtype=np.uint32)
             gid = self.scene.add_triangles(
                 o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)), o3d.core.Tensor(f)
             )
             self.gid_to_obj[int(gid)] = i
-            self.faces.append(obj.mesh.faces)
-            self.vertex_normals.append(None)
+        self.boxes = np.concatenate(boxes) if boxes else np.zeros((0, 2, 3))
+        self.box_object = np.array(box_object, np.intp)
         self.global_index = np.array(list(range(len(self.objects))) + [-1], np.intp)
         lut = np.full(max(self.gid_to_obj, default=0) + 2, -1, np.intp)  # intp: fast gathers
         for g, i in self.gid_to_obj.items():
             lut[g] = i
         self._lut = lut
         self._surface_table = None
-        if self.objects:  # Open3D builds the BVH on the first query: now, before any thread
+        if self.gid_to_obj:  # Open3D builds the BVH on the first query: now, before any thread
             self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
 
     def smooth_normals(self, i: int) -> np.ndarray:
@@ -161,16 +194,50 @@ class _Geometry:
             self._surface_table = _SurfaceTable(self)
         return self._surface_table
 
-    def cast(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray) -> _Hits:
+    def mesh_pixels(self, cam: Camera) -> np.ndarray | None:
+        """Pixels (flat, ``(h * w,) bool``) whose rays may meet an object cast by Open3D (not an
+        analytic box): the projected hulls of their bounding boxes. None (all pixels) when a
+        box is not wholly in front of the camera (e.g. the worn view inside the person's)."""
+        mask = np.zeros((cam.height, cam.width), np.uint8)
+        pad = 2.0 + (8.0 if cam.intrinsics.has_distortion else 0.0)
+        for i in set(self.gid_to_obj.values()):
+            lo, hi = self.objects[i].mesh.bounds
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            if not _in_front(cam, corners):
+                return None
+            uv = _projected_points(cam, corners)
+            if uv is not None:
+                _fill_hull(mask, uv, pad)
+        return mask.reshape(-1).astype(bool)
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray, *,
+             meshes: np.ndarray | None = None) -> _Hits:
         """Cast rays ``dirs[idx]`` ((n, 3) float32 unit directions, (m,) int) from ``origin``
-        (3,) float32."""
+        (3,) float32; ``meshes`` ((m,) bool): the rays that may meet an Open3D-cast object
+        (:meth:`mesh_pixels`; default all)."""
         from recon import _kernels
 
         idx = np.asarray(idx, np.int64)
-        if len(idx) == 0 or not self.objects:
-            n = len(idx)
-            return _Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.intp), np.zeros(n, np.uint32),
+        n = len(idx)
+        sub = idx if meshes is None else idx[meshes]
+        if len(sub) == n and n and self.gid_to_obj:
+            hits = self._cast_meshes(origin, dirs, idx)
+        else:
+            hits = _Hits(np.full(n, np.inf, np.float32), np.full(n, -1, np.intp), np.zeros(n, np.uint32),
                          np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32))
+            if len(sub) and self.gid_to_obj:
+                h = self._cast_meshes(origin, dirs, sub)
+                for name in _Hits.__slots__:
+                    getattr(hits, name)[meshes] = getattr(h, name)
+        if n and len(self.boxes):
+            _kernels.hit_boxes(origin, dirs, idx, np.ascontiguousarray(self.boxes[:, 0]),
+                               np.ascontiguousarray(self.boxes[:, 1]), self.box_object,
+                               hits.t, hits.obj, hits.prim, hits.uv, hits.normal)
+        return hits
+
+    def _cast_meshes(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray) -> _Hits:
+        from recon import _kernels
+
         rays = _kernels.rays_of(origin, dirs, idx)
         r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_CAST_THREADS[0])
         obj = _kernels.objects_of(r["geometry_ids"].numpy(), self._lut)
@@ -473,16 +540,18 @@ class _Imager:
         self.dirs, self.dz = _pixel_dirs(cam)
         self.shader = shader
         self.scene = scene
-        # In blocks whose temporaries stay in the core's cache: whole-image (n, 3) temporaries
-        # make this memory-bound, worst when two processes render side by side.
+        # In blocks whose rays and hits (60 bytes a ray) stay in the core's cache between the
+        # cast and the shading.
         self.t_static = np.empty(self.n, np.float32)
         self.color_static = np.empty((self.n, 3) if self.kind == "rgb" else self.n, np.float32)
         origin32 = self.origin.astype(np.float32)
+        meshes = static.mesh_pixels(cam)
         for a in range(0, self.n, _STATIC_BLOCK):
             b = min(a + _STATIC_BLOCK, self.n)
-            hits = static.cast(origin32, self.dirs, np.arange(a, b))
+            block = np.arange(a, b)
+            hits = static.cast(origin32, self.dirs, block, meshes=None if meshes is None else meshes[a:b])
             self.t_static[a:b] = hits.t
-            self.color_static[a:b] = self._shade_hits(static, hits, np.arange(a, b))
+            self.color_static[a:b] = self._shade_hits(static, hits, block)
         self._prev = None
         self._prev_uv = None
         enc = _encode_rgb if self.kind == "rgb" else _encode_ir
@@ -922,7 +991,7 @@ class _StaticCache:
         geom = getattr(scene, "_fm_static", None)
         if geom is None:
             objs = scene.static_objects
-            geom = _Geometry(objs, [np.asarray(o.mesh.vertices) for o in objs])
+            geom = _Geometry(objs, [np.asarray(o.mesh.vertices) for o in objs], analytic_boxes=True)
             object.__setattr__(scene, "_fm_static", geom)
         return geom
 

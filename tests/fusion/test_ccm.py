@@ -214,3 +214,13 @@ def test_real_depth_is_registered_to_the_rgb_imager(real_root):
         tilt, height, resid = fits["rgb"]
         assert tilt < 3.5 and 0.0 < height < 0.08 and resid < 0.01, fits
         assert fits["ir1"][1] < -0.1 and fits["ir1"][2] > 1.2 * resid, fits
+
+
+def test_grey_rgb_png_reads_as_three_equal_channels(real_root):
+    f = real_root / "view1" / "rgb" / "000000" / "0001.png"
+    grey = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(f), grey)
+    rgb = open_recording(real_root, 0).frame("c1", "rgb", 0)
+    assert rgb.shape == grey.shape + (3,)
+    for c in range(3):
+        np.testing.assert_array_equal(rgb[:, :, c], grey)

@@ -411,6 +411,33 @@ def test_textured_wall_shows_its_pattern_where_each_ray_meets_it(ccm_rig):
     assert np.percentile(err, 99.9) < 2.0 and err.max() < 3.0
 
 
+def test_static_layer_hits_what_open3d_hits(ccm_rig):
+    """Walls, floor and table in closed form and the person cast only within its projected
+    bounds: the same surfaces at the same distances as one Open3D cast of everything."""
+    scene = random_scene(np.random.default_rng(7), container=ccm_container(3), filling_type="rice",
+                         filling_fraction=0.5, n_frames=1, held=True)
+    objs = scene.static_objects
+    verts = [np.asarray(o.mesh.vertices) for o in objs]
+    fast = render._Geometry(objs, verts, analytic_boxes=True)
+    plain = render._Geometry(objs, verts)
+    assert {objs[i].name for i in fast.box_object} == {"walls", "floor", "table"}
+    culled = 0
+    for view in rig_for_scene(ccm_rig, scene):
+        cam = view.camera("ir1").with_intrinsics(view.intrinsics["ir1"].scaled(0.25))
+        dirs, _ = render._pixel_dirs(cam)
+        idx = np.arange(len(dirs))
+        meshes = fast.mesh_pixels(cam)
+        culled += meshes is not None and not meshes.all()
+        a = fast.cast(cam.center.astype(np.float32), dirs, idx, meshes=meshes)
+        b = plain.cast(cam.center.astype(np.float32), dirs, idx)
+        np.testing.assert_array_equal(a.obj, b.obj)
+        hit = b.obj >= 0
+        np.testing.assert_allclose(a.t[hit], b.t[hit], rtol=1e-6)
+        # Normals up to orientation (shading turns them to the viewer).
+        np.testing.assert_allclose(np.abs(a.normal[hit]), np.abs(b.normal[hit]), atol=1e-5)
+    assert culled >= 3  # the calibrated views see the person from outside its bounds
+
+
 def test_compiled_sine_is_accurate_to_float32():
     from recon import _kernels
     import numba
@@ -500,6 +527,11 @@ def test_align_depth_of_a_zoom_takes_the_nearest_point(ccm_rig):
     rows = np.rint((np.arange(180) - 0.3) / 1.5).astype(int)[:, None]
     cols = np.rint((np.arange(300) - 0.3) / 1.5).astype(int)[None, :]
     assert np.array_equal(align_depth(depth, src, dst), depth[rows, cols])
+    # A distorted dst takes its own projection (numpy) into the same z-buffer: a negligible
+    # distortion changes nothing.
+    tiny = dst.with_intrinsics(Intrinsics(K=K, width=300, height=180, dist=np.array([1e-12, 0, 0, 0, 0])))
+    assert tiny.intrinsics.has_distortion
+    assert np.array_equal(align_depth(depth, src, tiny), depth[rows, cols])
 
     depth[np.random.default_rng(0).random(depth.shape) < 0.2] = 0
     out = align_depth(depth, src, dst)
