@@ -324,8 +324,8 @@ def _init_worker() -> None:
     """A worker process: one ray-casting thread (the processes share the cores), and a heap
     that keeps what it frees. A recording allocates and frees image-sized arrays (1-11 MB)
     hundreds of times; glibc returns such blocks to the system and faults fresh zeroed pages
-    in on the next one, ~7 % of a recording's time here. The cost: the worker keeps its peak
-    memory (~1.5 GB) until it ends."""
+    in on the next one: half the page faults go and ~5 % of a recording's time here. The cost:
+    the worker keeps its peak memory (1.45 GB measured) until it ends."""
     set_ray_casting_threads(1)
     try:
         import ctypes
