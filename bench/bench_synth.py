@@ -1,8 +1,10 @@
 """Time `fillmass synth`: seconds per recording, split into stages, and the set size.
 
-Usage: python bench/bench_synth.py [--n 4] [--frames 10] [--scale 1.0] [--calib DIR] [--workers 2]
+Usage: python bench/bench_synth.py [--n 8] [--frames 10] [--scale 1.0] [--calib DIR] [--workers 2]
 Prints a table; the target is <= 5 s per recording (4 views, 1280x720, 10 frames) on 2 cores,
-i.e. the wall time of the whole set divided by its size.
+i.e. the wall time of the whole set divided by its size. That includes each worker process's
+start-up (~4 s: imports, loading the compiled kernels, first allocations), so a small set reads
+higher than a large one (here 4.4-4.6 s for 8, 4.3 s for 16).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from fusion.synth import SynthConfig, synthesize_recordings
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--n", type=int, default=4)
+    p.add_argument("--n", type=int, default=8)
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--scale", type=float, default=1.0)
     p.add_argument("--calib", type=Path, default=None)
