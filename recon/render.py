@@ -170,7 +170,8 @@ class _Geometry:
                 o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)), o3d.core.Tensor(f)
             )
             self.gid_to_obj[int(gid)] = i
-        self.boxes = np.concatenate(boxes) if boxes else np.zeros((0, 2, 3))
+        boxes = np.concatenate(boxes) if boxes else np.zeros((0, 2, 3))
+        self.box_lo, self.box_hi = np.ascontiguousarray(boxes[:, 0]), np.ascontiguousarray(boxes[:, 1])
         self.box_object = np.array(box_object, np.intp)
         self.global_index = np.array(list(range(len(self.objects))) + [-1], np.intp)
         lut = np.full(max(self.gid_to_obj, default=0) + 2, -1, np.intp)  # intp: fast gathers
@@ -199,15 +200,13 @@ class _Geometry:
         analytic box): the projected hulls of their bounding boxes. None (all pixels) when a
         box is not wholly in front of the camera (e.g. the worn view inside the person's)."""
         mask = np.zeros((cam.height, cam.width), np.uint8)
-        pad = 2.0 + (8.0 if cam.intrinsics.has_distortion else 0.0)
         for i in set(self.gid_to_obj.values()):
-            lo, hi = self.objects[i].mesh.bounds
-            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            corners = _bounds_corners(self.objects[i].mesh.bounds)
             if not _in_front(cam, corners):
                 return None
             uv = _projected_points(cam, corners)
             if uv is not None:
-                _fill_hull(mask, uv, pad)
+                _fill_hull(mask, uv, _hull_pad(cam))
         return mask.reshape(-1).astype(bool)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray, *,
@@ -229,9 +228,8 @@ class _Geometry:
                 h = self._cast_meshes(origin, dirs, sub)
                 for name in _Hits.__slots__:
                     getattr(hits, name)[meshes] = getattr(h, name)
-        if n and len(self.boxes):
-            _kernels.hit_boxes(origin, dirs, idx, np.ascontiguousarray(self.boxes[:, 0]),
-                               np.ascontiguousarray(self.boxes[:, 1]), self.box_object,
+        if n and len(self.box_object):
+            _kernels.hit_boxes(origin, dirs, idx, self.box_lo, self.box_hi, self.box_object,
                                hits.t, hits.obj, hits.prim, hits.uv, hits.normal)
         return hits
 
@@ -258,11 +256,16 @@ def _obb_corners(obj: SceneObject) -> np.ndarray:
     try:
         return np.asarray(obj.mesh.bounding_box_oriented.vertices)
     except Exception:  # degenerate hull: fall back to the axis-aligned box
-        lo, hi = obj.mesh.bounds
-        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return _bounds_corners(obj.mesh.bounds)
 
 
-# Box corners are numbered 4 x + 2 y + z (trimesh's box and the fallback above): an edge joins
+def _bounds_corners(bounds: np.ndarray) -> np.ndarray:
+    """The 8 corners (8, 3) of the axis-aligned box ``bounds`` (2, 3), numbered as below."""
+    lo, hi = bounds
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+# Box corners are numbered 4 x + 2 y + z (trimesh's box and _bounds_corners): an edge joins
 # two corners one bit apart.
 _BOX_EDGES = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6),
               (5, 7), (6, 7)]
@@ -299,6 +302,11 @@ def _flat_nonzero(mask: np.ndarray) -> np.ndarray:
 
     _, y, _, n = cv2.boundingRect(mask)
     return np.flatnonzero(mask[y : y + n].ravel()) + y * mask.shape[1]
+
+
+def _hull_pad(cam: Camera) -> float:
+    """Pixels to grow a projected hull by: 2, and 8 more under distortion (edges bow)."""
+    return 2.0 + (8.0 if cam.intrinsics.has_distortion else 0.0)
 
 
 def _fill_hull(mask: np.ndarray, uv: np.ndarray, pad: float) -> None:
@@ -598,7 +606,7 @@ class _Imager:
         import cv2
 
         mask = np.zeros((self.h, self.w), np.uint8)
-        pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)
+        pad = _hull_pad(self.cam)
         moves = {}
         for i, uv in uvs.items():
             old = prev[2].get(i)
@@ -652,7 +660,7 @@ class _Imager:
         return _flat_nonzero(mask)
 
     def _hull_roi(self, uvs) -> np.ndarray:
-        pad = 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0)  # edges bow under distortion
+        pad = _hull_pad(self.cam)
         allm = np.zeros((self.h, self.w), np.uint8)
         for uv in uvs.values():
             if uv is not None:
@@ -813,7 +821,7 @@ class _Imager:
                 for i in fr.container_index:
                     uv = _projected_points(self.cam, fr.corners[i])
                     if uv is not None:
-                        _fill_hull(hull, uv, 2.0 + (8.0 if self.cam.intrinsics.has_distortion else 0.0))
+                        _fill_hull(hull, uv, _hull_pad(self.cam))
                 ask = ask[hull.reshape(-1)[ask] > 0]
             if ask.size and fr.container.objects:
                 hc = fr.container.cast(self.origin.astype(np.float32), self.dirs, ask)
