@@ -63,7 +63,7 @@ def _scatter(zbuf, subbuf, cell, Z, sub):
 def align_project_pinhole(counts, a, b, depth_unit, fx, skew, cx, fy, cy):
     """Depth ``Z`` (inf: invalid) and pixel coordinates ``u``, ``v`` (n,) float32 in a pinhole
     ``dst`` of source depth ``counts`` (n,) uint16; ``a`` (3, n), ``b`` (3,) float32 from
-    ``sensor._aligned_rays``."""
+    ``sensor._aligned_rays``. With an identity ``K``: normalised coordinates."""
     n = counts.size
     Z = np.empty(n, np.float32)
     u = np.empty(n, np.float32)

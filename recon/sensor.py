@@ -295,24 +295,22 @@ def align_depth(depth: np.ndarray, src: Camera, dst: Camera, *, depth_unit: floa
     from recon import _kernels
 
     a, b = _aligned_rays(src, dst)
-    flat = depth.reshape(-1)
+    flat = np.ascontiguousarray(depth.reshape(-1))
     w, h = dst.width, dst.height
     # A point projected at (u, v) lies within one pixel (in x and in y) of the centres of pixels
     # floor(u) and floor(u) + 1 (centres at integer coordinates), likewise in v: it goes to
     # cell (floor u, floor v), whose z-buffer keeps the nearest point (two points share a cell
     # only where one hides the other) and its offset in the cell. Pixel (x, y) then chooses among
     # cells (x - 1..x, y - 1..y).
-    if dst.intrinsics.has_distortion:
-        z = flat.astype(np.float32) * np.float32(depth_unit)
-        Z = z * a[2] + b[2]
-        Z[(flat == 0) | ~(Z > 1e-6)] = np.inf
-        x, y = (z * a[0] + b[0]) / Z, (z * a[1] + b[1]) / Z
+    f32 = np.float32
+    if dst.intrinsics.has_distortion:  # normalised coordinates (an identity K), then distorted
+        Z, x, y = _kernels.align_project_pinhole(flat, a, b, f32(depth_unit), f32(1), f32(0), f32(0), f32(1), f32(0))
         uv = dst.intrinsics.normalised_to_pixels(np.column_stack([x, y])).astype(np.float32)
         u, v = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
     else:
         K = dst.K.astype(np.float32)
-        Z, u, v = _kernels.align_project_pinhole(np.ascontiguousarray(flat), a, b, np.float32(depth_unit),
-                                                 K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2])
+        Z, u, v = _kernels.align_project_pinhole(flat, a, b, f32(depth_unit), K[0, 0], K[0, 1], K[0, 2], K[1, 1],
+                                                 K[1, 2])
     zbuf, sub = _kernels.align_splat(Z, u, v, w, h)
     return _kernels.align_resolve(zbuf, sub, w, h, np.float32(1 + same_surface), np.float32(1 / depth_unit))
 
