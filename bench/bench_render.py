@@ -32,12 +32,12 @@ import numpy as np
 import tyro
 
 from calib import Rig, read_ccm_calibration
-from recon import render
-from recon.containers import ccm_container
+from recon.synthetic import render
+from recon.synthetic.containers import ccm_container
 from calib import Intrinsics, View
-from recon.render import ViewRenderer
-from recon.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene
-from recon.sensor import SensorConfig, depth_noise_std
+from recon.synthetic.render import ViewRenderer
+from recon.synthetic.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene
+from recon.synthetic.sensor import SensorConfig, depth_noise_std
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CALIB = REPO.parent / "shared" / "data" / "ccm_id12_0000" / "calib"

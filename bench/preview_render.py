@@ -21,9 +21,9 @@ import tyro
 from PIL import Image
 
 from calib import Rig, read_ccm_calibration
-from recon.containers import ccm_container, random_container
-from recon.render import render_recording
-from recon.scene import random_scene
+from recon.synthetic.containers import ccm_container, random_container
+from recon.synthetic.render import render_recording
+from recon.synthetic.scene import random_scene
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CALIB = REPO.parent / "shared" / "data" / "ccm_id12_0000" / "calib"

@@ -20,9 +20,9 @@ import numpy as np
 from audio.synthesis import ContainerAcoustics, ccm_filling_combinations, synthesize_clip
 from calib.calibfile import read_ccm_calibration
 from calib.camera import Intrinsics, Rig, View, look_at
-from recon.containers import CCM_CONTAINERS, BoxContainer, Container, random_container
-from recon.render import render_recording, set_ray_casting_threads
-from recon.scene import D435_IMAGER_OFFSETS, random_rig, random_scene
+from recon.synthetic.containers import CCM_CONTAINERS, BoxContainer, Container, random_container
+from recon.synthetic.render import render_recording, set_ray_casting_threads
+from recon.synthetic.scene import D435_IMAGER_OFFSETS, random_rig, random_scene
 
 from .ccm import write_annotations, write_recording
 from .mass import FILLING_DENSITIES, FILLING_TYPES, LEVEL_FRACTIONS, filling_mass

@@ -1,6 +1,6 @@
 """Geometry from views: containers, scenes, synthetic rendering, clouds, masks, primitive fits."""
 
-from .containers import (
+from .synthetic.containers import (
     CCM_CONTAINERS,
     BoxContainer,
     Container,
@@ -11,8 +11,8 @@ from .containers import (
     polygon_area_factor,
     random_container,
 )
-from .render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
-from .scene import (
+from .synthetic.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
+from .synthetic.scene import (
     D435_IMAGER_OFFSETS,
     FILLING_SURFACES,
     FillingType,
@@ -25,7 +25,7 @@ from .scene import (
     rig_for_scene,
     worn_view,
 )
-from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range, depth_noise_std
+from .synthetic.sensor import NoisePool, SensorConfig, align_depth, depth_from_range, depth_noise_std
 
 __all__ = [
     "CCM_CONTAINERS",

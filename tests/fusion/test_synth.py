@@ -7,7 +7,7 @@ from fusion.ccm import list_recordings
 from fusion.cli import main
 from fusion.mass import LEVEL_FRACTIONS, filling_mass
 from fusion.synth import SynthConfig, ccm_like_rig, container_acoustics, synthesize_recordings
-from recon.containers import CCM_CONTAINERS
+from recon.synthetic.containers import CCM_CONTAINERS
 
 TINY = dict(n=2, n_frames=2, scale=0.25, audio_duration=(3.0, 3.5))
 

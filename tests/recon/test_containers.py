@@ -8,7 +8,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from recon.containers import (
+from recon.synthetic.containers import (
     CCM_CONTAINERS,
     BoxContainer,
     RoundContainer,

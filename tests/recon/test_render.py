@@ -11,11 +11,11 @@ import pytest
 import trimesh
 
 from calib import Intrinsics, Rig, View, look_at, read_ccm_calibration
-from recon import render
-from recon.containers import BoxContainer, ccm_container
-from recon.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
-from recon.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
-from recon.sensor import SensorConfig, align_depth, depth_noise_std
+from recon.synthetic import render
+from recon.synthetic.containers import BoxContainer, ccm_container
+from recon.synthetic.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
+from recon.synthetic.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
+from recon.synthetic.sensor import SensorConfig, align_depth, depth_noise_std
 
 IR1 = SensorConfig(depth_registration="ir1")
 
@@ -326,7 +326,7 @@ def test_render_recording_outputs(ccm_rig):
 
 
 def test_flying_pixels_sit_between_the_two_sides_of_an_edge():
-    from recon.sensor import NoisePool, depth_from_range
+    from recon.synthetic.sensor import NoisePool, depth_from_range
 
     z = np.full((60, 80), 2.0, np.float32)
     z[:, :40] = 1.0
@@ -439,7 +439,7 @@ def test_static_layer_hits_what_open3d_hits(ccm_rig):
 
 
 def test_compiled_sine_is_accurate_to_float32():
-    from recon import _kernels
+    from recon.synthetic import _kernels
     import numba
 
     x = np.concatenate([np.linspace(-2e4, 2e4, 400_001), np.random.default_rng(0).uniform(-7, 7, 100_000)])
@@ -449,7 +449,7 @@ def test_compiled_sine_is_accurate_to_float32():
 
 
 def test_random_rig_moves_posed_views_a_little(ccm_rig):
-    from recon.scene import random_rig
+    from recon.synthetic.scene import random_rig
 
     rig = random_rig(np.random.default_rng(0), ccm_rig, max_angle_deg=3.0, max_shift=0.05)
     assert rig.names == ccm_rig.names and not rig["c4"].has_extrinsics

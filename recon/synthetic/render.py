@@ -7,8 +7,8 @@ and the amodal one (the ray meets the container at all).
 
 Depth: registered to ``sensor.depth_registration``'s imager. It is measured as the device does,
 by active stereo in the ir1 frame (noise, dropouts, flying pixels, stereo occlusion, glass: see
-:mod:`recon.sensor`); with ``"rgb"`` (the default, as in CCM) it is then aligned to the rgb
-imager (:func:`~recon.sensor.align_depth`): same shape and pixel grid as ``rgb``, z in the rgb
+:mod:`recon.synthetic.sensor`); with ``"rgb"`` (the default, as in CCM) it is then aligned to the rgb
+imager (:func:`~recon.synthetic.sensor.align_depth`): same shape and pixel grid as ``rgb``, z in the rgb
 frame, holes where ir1 could not see what rgb sees.
 
 Speed: the static part (room, table, person) is cast and shaded once per imager; each frame
@@ -16,7 +16,7 @@ re-casts only the pixels that the moving parts (container, filling, hand, arm) m
 against a small scene of those parts, and composites them over the static layer. Those pixels
 are the projected hulls of the parts' bounding boxes on a view's first frame, then the previous
 frame's silhouettes grown by the largest image motion of a box corner. Shading, depth
-registration and the sensor model run as compiled per-pixel loops (``recon._kernels``, numba).
+registration and the sensor model run as compiled per-pixel loops (``recon.synthetic._kernels``, numba).
 
 Transparency: a ray meeting glass gets its Fresnel reflection and tint (front and back walls at
 the front's incidence) and goes on without the glass; water likewise, then only opaque parts
@@ -214,7 +214,7 @@ class _Geometry:
         """Cast rays ``dirs[idx]`` ((n, 3) float32 unit directions, (m,) int) from ``origin``
         (3,) float32; ``meshes`` ((m,) bool): the rays that may meet an Open3D-cast object
         (:meth:`mesh_pixels`; default all)."""
-        from recon import _kernels
+        from . import _kernels
 
         idx = np.asarray(idx, np.int64)
         n = len(idx)
@@ -234,7 +234,7 @@ class _Geometry:
         return hits
 
     def _cast_meshes(self, origin: np.ndarray, dirs: np.ndarray, idx: np.ndarray) -> _Hits:
-        from recon import _kernels
+        from . import _kernels
 
         rays = _kernels.rays_of(origin, dirs, idx)
         r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_CAST_THREADS[0])
@@ -465,7 +465,7 @@ class _SurfaceTable:
     """The surfaces of a geometry's objects as arrays, for ``_kernels.shade_hits``."""
 
     def __init__(self, geom: _Geometry):
-        from recon import _kernels
+        from . import _kernels
 
         objs = geom.objects
         k = len(objs)
@@ -570,7 +570,7 @@ class _Imager:
     def _shade_hits(self, geom: _Geometry, hits: _Hits, idx) -> np.ndarray:
         """Shade the opaque hits of rays ``idx`` (pixel indices; hits aligned with them): (m, 3)
         linear rgb or (m,) IR, 0 where nothing was hit."""
-        from recon import _kernels
+        from . import _kernels
 
         rgb = self.kind == "rgb"
         out = np.empty((len(idx), 3 if rgb else 1), np.float32)
@@ -839,7 +839,7 @@ class ViewRenderer:
     ----------
     scene : Scene
     view : View
-        Must have extrinsics (use :func:`~recon.scene.rig_for_scene` for the worn view) and the
+        Must have extrinsics (use :func:`~recon.synthetic.scene.rig_for_scene` for the worn view) and the
         imagers ``rgb``, ``ir1``, ``ir2``.
     sensor : SensorConfig
     rng : numpy Generator
@@ -972,7 +972,7 @@ class ViewRenderer:
             depth = align_depth(depth, im1.cam, imc.cam, depth_unit=cfg.depth_unit,
                                 same_surface=cfg.edge_jump)
 
-        from recon import _kernels
+        from . import _kernels
 
         def finish(img, im, sigma):
             noisy = _kernels.add_noise_u8(img.reshape(-1), self.pool.int_normal(img.size, sigma))

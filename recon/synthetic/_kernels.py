@@ -10,7 +10,7 @@ Depth registration and the depth sensor keep the float32 arithmetic of the numpy
 replaced, bit for bit. Shading differs from it in the last bits: the textures' sines are a
 polynomial (:func:`_sin`) that vectorises.
 
-Imported lazily by :mod:`recon.sensor` and :mod:`recon.render` (importing numba costs ~0.3 s).
+Imported lazily by :mod:`recon.synthetic.sensor` and :mod:`recon.synthetic.render` (importing numba costs ~0.3 s).
 """
 
 from __future__ import annotations

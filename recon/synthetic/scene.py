@@ -426,7 +426,7 @@ def random_scene(
     ----------
     rng : numpy Generator
     container : RoundContainer or BoxContainer, optional
-        Drawn with :func:`~recon.containers.random_container` when omitted.
+        Drawn with :func:`~recon.synthetic.containers.random_container` when omitted.
     filling_type : {"none", "pasta", "rice", "water"}
     filling_fraction : float
         Fraction of capacity by volume (CCM: 0, 0.5, 0.9).

@@ -195,7 +195,7 @@ def depth_from_range(
     """
     import cv2
 
-    from recon import _kernels
+    from . import _kernels
 
     z = np.asarray(z, dtype=np.float32)
     h, w = z.shape
@@ -292,7 +292,7 @@ def align_depth(depth: np.ndarray, src: Camera, dst: Camera, *, depth_unit: floa
     if depth.shape != (src.height, src.width):
         raise ValueError(f"depth of shape {depth.shape} does not match the {src.width}x{src.height} "
                          f"source imager")
-    from recon import _kernels
+    from . import _kernels
 
     a, b = _aligned_rays(src, dst)
     flat = np.ascontiguousarray(depth.reshape(-1))
@@ -351,7 +351,7 @@ def projector_dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     dots : (n,) float32
         In [0, 1]; 0 outside the projector's field of view.
     """
-    from recon import _kernels
+    from . import _kernels
 
     img, x0, y0, res = _dot_table()
     with np.errstate(invalid="ignore"):
