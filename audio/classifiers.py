@@ -12,12 +12,11 @@ A classifier is used in two steps so that cross-validation featurises each clip 
 ``fit`` and ``predict`` chain them. Items are :class:`audio.io.Audio` clips (``input="audio"``)
 or ``(T, 128)`` embedding sequences (``input="embedding"``).
 
-Model files hold one model each, with its configuration and label maps: sklearn models are
-joblib pickles (``.joblib``, checked against the scikit-learn version that wrote them), the torch
-nets of :mod:`audio.nets` are ``.pt`` files (a state dict and a JSON-able config, loaded with
-``weights_only=True``). :func:`load_model` reads either and fails with :class:`ModelFileError`,
-naming the file, on a wrong or corrupt one. (A joblib file is a pickle: load only model files
-you trust; the ``.pt`` files hold tensors and plain values only.)
+Model files hold one model each, with its configuration and label maps, in formats that cannot
+run code (:mod:`audio.modelfile`): the sklearn models here are skops files (``.skops``, checked
+against the scikit-learn version that wrote them), the torch nets of :mod:`audio.nets`
+safetensors files. :func:`audio.ensemble.load_model` reads either and fails with
+:class:`ModelFileError`, naming the file, on a wrong, corrupt, old (pickle) or unsafe one.
 """
 
 from __future__ import annotations
@@ -31,6 +30,8 @@ import numpy as np
 
 from .features import FeatureConfig, audio_clip_features
 from .io import Audio
+from .labels import JOINT_CLASSES, LEVEL_NAMES, TYPE_NAMES, label_maps
+from .modelfile import FORMAT, FORMAT_VERSION, ModelFileError, read_skops, write_skops
 
 __all__ = [
     "TYPE_NAMES",
@@ -49,32 +50,12 @@ __all__ = [
     "VectorModelConfig",
     "VectorClassifier",
     "PackedForest",
-    "load_model",
 ]
-
-TYPE_NAMES: tuple[str, ...] = ("none", "pasta", "rice", "water")
-"""Filling type classes, CCM codes 0..3."""
-LEVEL_NAMES: tuple[str, ...] = ("empty", "half-full", "full")
-"""Filling level classes, CCM codes 0..2 (0, 50, 90 %)."""
-JOINT_CLASSES: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (1, 2), (2, 1), (2, 2), (3, 1), (3, 2))
-"""The (type, level) pairs CCM has: the joint 7-class labels, in this order."""
-FORMAT = "fillmass-audio-model"
-"""Tag stored in every model file."""
-FORMAT_VERSION = 1
 
 _JOINT_INDEX = {p: i for i, p in enumerate(JOINT_CLASSES)}
 # (7, 4) and (7, 3) 0/1 matrices that marginalise joint probabilities
 _J2T = np.array([[float(t == k) for k in range(4)] for t, _ in JOINT_CLASSES])
 _J2L = np.array([[float(lv == k) for k in range(3)] for _, lv in JOINT_CLASSES])
-
-
-class ModelFileError(ValueError):
-    """A model file is missing, corrupt, of another kind or of an incompatible version."""
-
-    def __init__(self, path: str | Path, reason: str):
-        self.path = Path(path)
-        self.reason = reason
-        super().__init__(f"{self.path}: {reason}")
 
 
 class EmbeddingError(ValueError):
@@ -354,6 +335,8 @@ class VectorClassifier:
         Shown in tables and file names; default ``"{estimator}-{input}"``.
     """
 
+    FILE_SUFFIX = ".skops"
+
     def __init__(self, config: VectorModelConfig = VectorModelConfig(), *, name: str | None = None):
         self.config = config
         self.name = name or f"{config.estimator.replace('_', '-')}-{config.input}"
@@ -478,74 +461,41 @@ class VectorClassifier:
 
     # ---- files
     def save(self, path: str | Path) -> Path:
-        """Write one ``.joblib`` file (config, label maps, chosen hyper-parameters, estimators)."""
-        import joblib
+        """Write one skops file (config, label maps, chosen hyper-parameters, estimators)."""
         import sklearn
 
         if not self.models_:
             raise RuntimeError(f"{self.name}: not fitted")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        joblib.dump({
+        return write_skops(path, {
             "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "vector", "name": self.name,
             "sklearn_version": sklearn.__version__, "config": _config_to_dict(self.config),
-            "labels": _label_maps(), "chosen": self.chosen_, "models": self.models_,
-        }, path, compress=("xz", 6))
-        return path
+            "labels": label_maps(), "chosen": self.chosen_, "models": self.models_,
+        })
 
     @classmethod
-    def _from_payload(cls, payload: dict, path: Path) -> "VectorClassifier":
+    def load(cls, path: str | Path) -> "VectorClassifier":
+        """Read a file written by :meth:`save`.
+
+        Raises
+        ------
+        ModelFileError
+            If it is missing, not a skops file, names a type fillmass files never hold, or is
+            of another format version or scikit-learn version.
+        """
         import sklearn
 
+        path = Path(path)
+        if not path.is_file():
+            raise ModelFileError(path, "model file not found")
+        payload = read_skops(path, kind="vector")
         if payload.get("sklearn_version") != sklearn.__version__:
             raise ModelFileError(path, f"written by scikit-learn {payload.get('sklearn_version')}, "
                                        f"this is {sklearn.__version__}: retrain the model")
-        m = cls(_vector_config_from_dict(payload["config"]), name=payload["name"])
-        m.models_, m.chosen_ = payload["models"], payload["chosen"]
-        return m
-
-
-def _label_maps() -> dict:
-    return {"type": list(TYPE_NAMES), "level": list(LEVEL_NAMES), "joint": [list(p) for p in JOINT_CLASSES]}
-
-
-def _check_labels(payload: dict, path: Path) -> None:
-    if payload.get("labels") != _label_maps():
-        raise ModelFileError(path, f"label maps {payload.get('labels')} differ from this version's {_label_maps()}")
-
-
-def load_model(path: str | Path):
-    """Read a model file written by a classifier's ``save`` (``.joblib`` or ``.pt``).
-
-    Raises
-    ------
-    ModelFileError
-        If the file is missing, corrupt, not a fillmass audio model, or of another version.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(path, "model file not found")
-    if path.suffix == ".joblib":
-        import joblib
-
         try:
-            payload = joblib.load(path)
-        except Exception as e:  # pickle raises many types on corrupt input
-            raise ModelFileError(path, f"not a readable joblib file ({type(e).__name__}: {e})") from e
-        _check_header(payload, path, "vector")
-        return VectorClassifier._from_payload(payload, path)
-    if path.suffix == ".pt":
-        from . import nets
-
-        return nets.load_net(path)
-    raise ModelFileError(path, f"unknown model file type {path.suffix!r} (expected .joblib or .pt)")
-
-
-def _check_header(payload: Any, path: Path, kind: str | None = None) -> None:
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ModelFileError(path, "not a fillmass audio model file")
-    if payload.get("format_version") != FORMAT_VERSION:
-        raise ModelFileError(path, f"model format version {payload.get('format_version')}, expected {FORMAT_VERSION}")
-    if kind is not None and payload.get("kind") != kind:
-        raise ModelFileError(path, f"holds a {payload.get('kind')!r} model, expected {kind!r}")
-    _check_labels(payload, path)
+            m = cls(_vector_config_from_dict(payload["config"]), name=payload["name"])
+            m.models_, m.chosen_ = dict(payload["models"]), dict(payload["chosen"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelFileError(path, f"inconsistent model file ({type(e).__name__}: {e})") from e
+        return m

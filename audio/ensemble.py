@@ -1,9 +1,10 @@
 """Ensembles: the mean of the members' class probabilities (as the seed), made consistent.
 
-A model folder (what ``fillmass audio train`` writes) holds one file per member and
-``ensemble.json``::
+A model folder (what ``fillmass audio train`` writes) holds one file per member (``.skops``
+for the scikit-learn models, ``.safetensors`` for the nets: formats that cannot run code, see
+:mod:`audio.modelfile`) and ``ensemble.json``::
 
-    {"format": "fillmass-audio-model", "format_version": 1, "kind": "ensemble",
+    {"format": "fillmass-audio-model", "format_version": 2, "kind": "ensemble",
      "input": "audio" | "embedding", "consistency": "project" | "none",
      "members": [{"name": ..., "file": ...}, ...], "training": {...}}
 """
@@ -16,16 +17,19 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .classifiers import (
+from .classifiers import FillingPrediction, consistent_probabilities
+from .modelfile import (
     FORMAT,
     FORMAT_VERSION,
-    FillingPrediction,
+    PICKLE_SUFFIXES,
+    RECREATE_HINT,
     ModelFileError,
-    consistent_probabilities,
-    load_model,
+    refuse_pickle,
+    sniff_pickle,
 )
 
 __all__ = [
+    "load_model",
     "combine_predictions",
     "Ensemble",
     "load_ensemble",
@@ -39,6 +43,35 @@ __all__ = [
 ENSEMBLE_FILE = "ensemble.json"
 
 Consistency = Literal["project", "none"]
+
+
+def load_model(path: str | Path):
+    """Read one member file written by a classifier's ``save``, by its suffix.
+
+    ``.skops``: :meth:`audio.classifiers.VectorClassifier.load`; ``.safetensors``:
+    :func:`audio.nets.load_net`. Pickle-based files (``.joblib``, ``.pt``, ...: format 1, or
+    not fillmass's) are refused without being opened.
+
+    Raises
+    ------
+    ModelFileError
+        If the file is missing, corrupt, unsafe, not a fillmass audio model, or of another version.
+    """
+    path = Path(path)
+    if path.suffix.lower() in PICKLE_SUFFIXES:
+        refuse_pickle(path)
+    if not path.is_file():
+        raise ModelFileError(path, "model file not found")
+    sniff_pickle(path)  # a pickle under a new-format name
+    if path.suffix == ".skops":
+        from .classifiers import VectorClassifier
+
+        return VectorClassifier.load(path)
+    if path.suffix == ".safetensors":
+        from .nets import load_net
+
+        return load_net(path)
+    raise ModelFileError(path, f"unknown model file type {path.suffix!r} (expected .skops or .safetensors)")
 
 
 def combine_predictions(preds: Sequence[FillingPrediction], *, consistency: Consistency = "project") -> FillingPrediction:
@@ -85,13 +118,12 @@ class Ensemble:
         return {m.name: m.predict(items, sources=sources) for m in self.members}
 
     def save(self, folder: str | Path) -> Path:
-        """Write each member (``<name>.joblib`` / ``.pt``) and ``ensemble.json`` into ``folder``."""
+        """Write each member (``<name>.skops`` / ``.safetensors``) and ``ensemble.json`` into ``folder``."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         entries = []
         for m in self.members:
-            suffix = ".pt" if hasattr(m, "nets_") else ".joblib"
-            file = f"{m.name}{suffix}"
+            file = f"{m.name}{m.FILE_SUFFIX}"
             m.save(folder / file)
             entries.append({"name": m.name, "file": file})
         meta = {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": "ensemble", "input": self.input,
@@ -122,7 +154,11 @@ def load_ensemble(folder: str | Path) -> Ensemble:
     if not isinstance(meta, dict) or meta.get("format") != FORMAT or meta.get("kind") != "ensemble":
         raise ModelFileError(meta_path, "not a fillmass audio ensemble description")
     if meta.get("format_version") != FORMAT_VERSION:
-        raise ModelFileError(meta_path, f"format version {meta.get('format_version')}, expected {FORMAT_VERSION}")
+        old = ""
+        if meta.get("format_version") == 1:
+            old = " (its members are joblib and torch pickles, which can run code: not loaded)"
+        raise ModelFileError(meta_path, f"format version {meta.get('format_version')}, expected {FORMAT_VERSION}{old}; "
+                                        f"{RECREATE_HINT}")
     try:
         members = [load_model(folder / e["file"]) for e in meta["members"]]
         return Ensemble(members, consistency=meta.get("consistency", "project"), training=meta.get("training"))

@@ -14,8 +14,8 @@ Both take ``targets``: ``"multitask"`` (one trunk, a type head and a level head,
 seeds, single-process data), and ``seeds`` with several values bags nets whose probabilities
 are averaged.
 
-Files (``.pt``): ``torch.save`` of a dict of the config, label maps, input normalisation and
-state dicts, read back with ``torch.load(weights_only=True)`` (no pickled code).
+Files (``.safetensors``, see :mod:`audio.modelfile`): every net's weights and the input
+normalisation as raw tensors, the config and label maps as a JSON header; nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -27,22 +27,11 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from .classifiers import (
-    FORMAT,
-    FORMAT_VERSION,
-    JOINT_CLASSES,
-    LEVEL_NAMES,
-    TYPE_NAMES,
-    FillingPrediction,
-    ModelFileError,
-    _check_header,
-    _label_maps,
-    check_embedding,
-    joint_labels,
-    joint_to_type_level,
-)
+from .classifiers import FillingPrediction, check_embedding, joint_labels, joint_to_type_level
 from .features import MelConfig, audio_log_mel
 from .io import Audio
+from .labels import JOINT_CLASSES, LEVEL_NAMES, TYPE_NAMES, label_maps
+from .modelfile import FORMAT, FORMAT_VERSION, ModelFileError, read_safetensors, write_safetensors
 
 __all__ = ["GRUConfig", "CNNConfig", "EmbeddingGRU", "MelCNN", "load_net", "count_parameters"]
 
@@ -200,6 +189,7 @@ class _NetClassifier:
 
     kind = ""
     config: GRUConfig | CNNConfig
+    FILE_SUFFIX = ".safetensors"
 
     def __init__(self, config, *, name: str | None = None):
         self.config = config
@@ -334,21 +324,26 @@ class _NetClassifier:
         return sum(count_parameters(n) for n in self.nets_[0]) if self.nets_ else 0
 
     def save(self, path: str | Path) -> Path:
-        """Write one ``.pt`` file: config, label maps, normalisation and every net's weights."""
-        import torch
+        """Write one safetensors file: config, label maps, normalisation and every net's weights.
 
+        Tensors are named ``net.<seed index>.<head group>.<state dict key>`` and ``norm.mean``,
+        ``norm.std``; the header's ``nets`` gives the head groups per seed.
+        """
         if not self.nets_:
             raise RuntimeError(f"{self.name}: not fitted")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
+        header = {
             "format": FORMAT, "format_version": FORMAT_VERSION, "kind": self.kind, "name": self.name,
-            "config": _jsonable(dataclasses.asdict(self.config)), "labels": _label_maps(),
-            "norm": None if self.norm_ is None else [torch.from_numpy(np.asarray(a, np.float32)) for a in self.norm_],
-            "state": [[net.state_dict() for net in nets] for nets in self.nets_],
+            "config": _jsonable(dataclasses.asdict(self.config)), "labels": label_maps(),
+            "nets": [len(nets) for nets in self.nets_], "norm": self.norm_ is not None,
         }
-        torch.save(payload, path)
-        return path
+        arrays = {f"net.{i}.{g}.{k}": v.detach().cpu().numpy()
+                  for i, nets in enumerate(self.nets_) for g, net in enumerate(nets)
+                  for k, v in net.state_dict().items()}
+        if self.norm_ is not None:
+            arrays["norm.mean"], arrays["norm.std"] = (np.asarray(a, np.float32) for a in self.norm_)
+        return write_safetensors(path, header, arrays)
 
 
 def _jsonable(d):
@@ -452,47 +447,57 @@ class MelCNN(_NetClassifier):
 
 
 def load_net(path: str | Path) -> EmbeddingGRU | MelCNN:
-    """Read a ``.pt`` file written by :meth:`EmbeddingGRU.save` or :meth:`MelCNN.save`.
+    """Read a safetensors file written by :meth:`EmbeddingGRU.save` or :meth:`MelCNN.save`.
 
     Raises
     ------
     ModelFileError
-        If it is not a readable torch file, not a fillmass net, or its weights do not fit.
+        If it is not a safetensors file, not a fillmass net of this format version, or its
+        weights do not fit the nets its config builds.
     """
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(path, "model file not found")
+    header, arrays = read_safetensors(path)
+    kind = header.get("kind")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises pickle/zip errors of many types on corrupt input
-        raise ModelFileError(path, f"not a readable torch file ({type(e).__name__}: {e})") from e
-    _check_header(payload, path)
-    kind = payload.get("kind")
-    try:
-        cfg = dict(payload["config"])
+        cfg = dict(header["config"])
         if kind == "gru":
             cfg["seeds"] = tuple(cfg["seeds"])
-            model = EmbeddingGRU(GRUConfig(**cfg), name=payload["name"])
+            model = EmbeddingGRU(GRUConfig(**cfg), name=header["name"])
         elif kind == "cnn":
             cfg["seeds"], cfg["channels"] = tuple(cfg["seeds"]), tuple(cfg["channels"])
             cfg["mel"] = MelConfig(**cfg["mel"])
-            model = MelCNN(CNNConfig(**cfg), name=payload["name"])
+            model = MelCNN(CNNConfig(**cfg), name=header["name"])
         else:
             raise ModelFileError(path, f"holds a {kind!r} model, not a net")
         heads = model._head_groups()
+        if len(header["nets"]) != len(model.config.seeds):
+            raise ValueError(f"{len(header['nets'])} seeds of nets, the config has {len(model.config.seeds)}")
         model.nets_ = []
-        for states in payload["state"]:
+        used = set()
+        for i, n_groups in enumerate(header["nets"]):
+            if n_groups != len(heads):
+                raise ValueError(f"seed {i} has {n_groups} nets, the config builds {len(heads)}")
             nets = []
-            for hsizes, state in zip(heads, states, strict=True):
+            for g, hsizes in enumerate(heads):
                 net = model._build(hsizes)
-                net.load_state_dict(state)
+                prefix = f"net.{i}.{g}."
+                state = {k[len(prefix):]: torch.from_numpy(np.array(v))
+                         for k, v in arrays.items() if k.startswith(prefix)}
+                used.update(prefix + k for k in state)
+                net.load_state_dict(state, strict=True)
                 net.eval()
                 nets.append(net)
             model.nets_.append(nets)
-        norm = payload.get("norm")
-        model.norm_ = None if norm is None else (norm[0].numpy(), norm[1].numpy())
+        if header["norm"]:
+            model.norm_ = (arrays["norm.mean"], arrays["norm.std"])
+            used.update(("norm.mean", "norm.std"))
+        extra = sorted(set(arrays) - used)
+        if extra:
+            raise ValueError(f"tensors no net reads: {extra[:5]}")
     except ModelFileError:
         raise
     except Exception as e:  # missing keys, shape mismatches

@@ -5,10 +5,15 @@ Format (as found in the real CCM files): a list whose item 0 maps ``rgb``, ``ir1
 name), "tvec": 3x1 translation (m), "projMatrix": K [R|t]}``, world to camera, or is ``None`` when
 the view has no extrinsics. Some files carry two more items (pixel coordinates) that nothing
 reads. The files were written by Python 2, hence latin1 unpickling. No distortion is stored.
+
+Calibration files come with datasets from elsewhere, and a pickle can name any Python callable:
+they are read by a restricted unpickler that builds only lists, dicts, strings, numbers and numpy
+arrays (:data:`PICKLE_GLOBALS`); any other global is refused, before anything is called.
 """
 
 from __future__ import annotations
 
+import _codecs
 import io
 import pickle
 from pathlib import Path
@@ -23,6 +28,7 @@ __all__ = [
     "write_ccm_calibration",
     "CCM_IMAGERS",
     "CCM_IMAGE_SIZE",
+    "PICKLE_GLOBALS",
 ]
 
 CCM_IMAGERS = ("rgb", "ir1", "ir2")
@@ -47,15 +53,54 @@ class CalibrationFileError(ValueError):
         super().__init__(f"{self.path}: {reason}")
 
 
+def _latin1_encode(obj, encoding="latin1", errors="strict"):
+    """``_codecs.encode`` as protocol-2 pickles use it for bytes (latin1 only, nothing else)."""
+    if not isinstance(obj, str) or encoding not in ("latin1", "latin-1") or errors != "strict":
+        raise pickle.UnpicklingError(f"refused global _codecs.encode with encoding {encoding!r}")
+    return _codecs.encode(obj, "latin1")
+
+
+PICKLE_GLOBALS: dict[tuple[str, str], object] = {
+    # numpy arrays: _reconstruct(ndarray, shape, dtype) then ndarray.__setstate__; numpy 1.x
+    # wrote "numpy.core" (every real CCM file), numpy 2 writes "numpy._core".
+    ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
+    ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+    # numpy scalars (np.float64 values)
+    ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
+    ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,
+    # bytes in protocol-2 pickles, as write_ccm_calibration writes them
+    ("_codecs", "encode"): _latin1_encode,
+}
+"""The only globals a calibration pickle may name: what the real CCM files (numpy arrays, protocol
+0) and :func:`write_ccm_calibration` (protocol 2) hold, found by listing the globals of every real
+file in ../shared/data."""
+
+
+class _RefusedGlobal(pickle.UnpicklingError):
+    pass
+
+
+class _CalibrationUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str):
+        try:
+            return PICKLE_GLOBALS[(module, name)]
+        except KeyError:
+            raise _RefusedGlobal(f"refused global {module}.{name}") from None
+
+
 def _unpickle(path: Path):
     try:
         data = path.read_bytes()
     except OSError as e:
         raise CalibrationFileError(path, f"cannot read ({e.strerror or e})") from e
     try:
-        u = pickle._Unpickler(io.BytesIO(data))  # type: ignore[attr-defined]
-        u.encoding = "latin1"
-        return u.load()
+        return _CalibrationUnpickler(io.BytesIO(data), encoding="latin1").load()
+    except _RefusedGlobal as e:
+        raise CalibrationFileError(
+            path, f"{e}: a calibration pickle may hold only lists, dicts, strings, numbers and "
+                  "numpy arrays; not loaded (nothing in it was run)") from e
     except Exception as e:  # pickle raises many types on corrupt data
         raise CalibrationFileError(path, f"not a readable pickle ({type(e).__name__}: {e})") from e
 

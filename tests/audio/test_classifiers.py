@@ -19,11 +19,10 @@ from audio.classifiers import (
     consistent_probabilities,
     joint_labels,
     joint_to_type_level,
-    load_model,
     pool_embedding,
 )
 from audio.embeddings import parse_ccm_name, read_embedding, read_embedding_folder
-from audio.ensemble import Ensemble, combine_predictions, load_ensemble
+from audio.ensemble import Ensemble, combine_predictions, load_ensemble, load_model
 from audio.features import MelConfig
 from audio.io import Audio
 from audio.nets import CNNConfig, EmbeddingGRU, GRUConfig, MelCNN, count_parameters
@@ -184,7 +183,7 @@ def test_vector_classifier_learns_and_round_trips(estimator, targets, tmp_path):
     assert (pred.filling_level == fl[~train]).mean() > 0.9
     assert set(m.chosen_) == ({"joint"} if targets == "joint" else {"type", "level"})
     assert all(v in grid for v in m.chosen_.values())
-    path = m.save(tmp_path / "m.joblib")
+    path = m.save(tmp_path / "m.skops")
     again = load_model(path)
     np.testing.assert_array_equal(again.predict_features(x[~train]).type_proba, pred.type_proba)
     assert again.config == cfg
@@ -204,30 +203,37 @@ def test_packed_forest_equals_scikit_learn(kind):
 
 
 def test_model_files_fail_clearly(tmp_path):
-    import joblib
+    import skops.io
 
-    bad = tmp_path / "bad.joblib"
+    bad = tmp_path / "bad.skops"
     bad.write_bytes(b"\x00garbage")
-    with pytest.raises(ModelFileError, match="bad.joblib: not a readable joblib file"):
+    with pytest.raises(ModelFileError, match="bad.skops: not a readable skops file"):
         load_model(bad)
-    other = tmp_path / "other.joblib"
-    joblib.dump({"some": "dict"}, other)
+    other = tmp_path / "other.skops"
+    skops.io.dump({"some": "dict"}, other)
     with pytest.raises(ModelFileError, match="not a fillmass audio model"):
         load_model(other)
     ft, fl, cid = toy_labels(7)
     m = VectorClassifier(VectorModelConfig(grid=(3,), n_jobs=1, input="embedding")).fit_features(
         toy_vectors(ft, fl), ft, fl)
-    p = m.save(tmp_path / "m.joblib")
-    payload = joblib.load(p)
+    p = m.save(tmp_path / "m.skops")
+    assert VectorClassifier.load(p).name == m.name
+    from audio.modelfile import SKOPS_TYPES
+
+    payload = skops.io.load(p, trusted=list(SKOPS_TYPES))
     payload["sklearn_version"] = "0.1"
-    joblib.dump(payload, p)
+    skops.io.dump(payload, p)
     with pytest.raises(ModelFileError, match="scikit-learn 0.1"):
         load_model(p)
+    payload["format_version"] = 1
+    skops.io.dump(payload, p)
+    with pytest.raises(ModelFileError, match="m.skops: model format version 1, expected 2: re-create"):
+        load_model(p)
     with pytest.raises(ModelFileError, match="not found"):
-        load_model(tmp_path / "missing.joblib")
-    (tmp_path / "x.pt").write_bytes(b"PK\x03\x04 not torch")
-    with pytest.raises(ModelFileError, match="x.pt: not a readable torch file"):
-        load_model(tmp_path / "x.pt")
+        load_model(tmp_path / "missing.skops")
+    (tmp_path / "x.safetensors").write_bytes(b"PK\x03\x04 not safetensors")
+    with pytest.raises(ModelFileError, match="x.safetensors: not a readable safetensors file"):
+        load_model(tmp_path / "x.safetensors")
     with pytest.raises(ModelFileError, match="unknown model file type"):
         load_model(bad.rename(tmp_path / "bad.txt"))
 
@@ -284,7 +290,7 @@ def test_gru_handles_t1_refuses_empty_and_round_trips(tmp_path):
     m = EmbeddingGRU(cfg).fit(seqs, ft, fl)
     pred = m.predict(seqs)
     assert (pred.filling_type == ft).mean() > 0.9 and (pred.filling_level == fl).mean() > 0.9
-    path = m.save(tmp_path / "gru.pt")
+    path = m.save(tmp_path / "gru.safetensors")
     again = load_model(path)
     np.testing.assert_allclose(again.predict(seqs).level_proba, pred.level_proba, rtol=1e-6, atol=1e-7)
     with pytest.raises(EmbeddingError, match="clip_0.npy: empty embedding"):
@@ -297,15 +303,23 @@ def test_gru_handles_t1_refuses_empty_and_round_trips(tmp_path):
 
 
 def test_gru_file_with_wrong_weights_fails(tmp_path):
-    import torch
+    from audio.modelfile import read_safetensors, write_safetensors
 
     ft, fl, _ = toy_labels(2)
     m = EmbeddingGRU(GRUConfig(hidden=8, layers=1, epochs=1, threads=1)).fit(toy_sequences(ft, fl), ft, fl)
-    path = m.save(tmp_path / "g.pt")
-    payload = torch.load(path, weights_only=True)
-    payload["config"]["hidden"] = 16
-    torch.save(payload, path)
-    with pytest.raises(ModelFileError, match="g.pt: inconsistent model file"):
+    path = m.save(tmp_path / "g.safetensors")
+    header, arrays = read_safetensors(path)
+    header["config"]["hidden"] = 16
+    write_safetensors(path, header, arrays)
+    with pytest.raises(ModelFileError, match="g.safetensors: inconsistent model file"):
+        load_model(path)
+    header["config"]["hidden"] = 8
+    write_safetensors(path, header, {**arrays, "net.1.0.gru.weight": np.zeros(3, np.float32)})
+    with pytest.raises(ModelFileError, match="tensors no net reads"):
+        load_model(path)
+    header["kind"] = "vector"
+    write_safetensors(path, header, arrays)
+    with pytest.raises(ModelFileError, match="holds a 'vector' model, not a net"):
         load_model(path)
 
 
@@ -325,7 +339,7 @@ def test_cnn_default_size_and_round_trip(tmp_path):
     m = MelCNN(cfg).fit(clips, [0, 1, 2, 3], [0, 1, 2, 1])
     pred = m.predict(clips)
     np.testing.assert_allclose(pred.type_proba.sum(1), 1, rtol=1e-5)
-    again = load_model(m.save(tmp_path / "cnn.pt"))
+    again = load_model(m.save(tmp_path / "cnn.safetensors"))
     np.testing.assert_allclose(again.predict(clips).type_proba, pred.type_proba, rtol=1e-5, atol=1e-6)
     assert isinstance(again, MelCNN) and again.config == cfg
     assert torch.get_num_threads() >= 1
@@ -373,11 +387,11 @@ def test_ensemble_average_and_files(tmp_path):
     np.testing.assert_allclose(pred.type_proba, expected.type_proba)
     folder = ens.save(tmp_path / "model")
     meta = json.loads((folder / "ensemble.json").read_text())
-    assert [e["file"] for e in meta["members"]] == ["logistic-embedding.joblib", "gru-multitask.pt"]
+    assert [e["file"] for e in meta["members"]] == ["logistic-embedding.skops", "gru-multitask.safetensors"]
     again = load_ensemble(folder)
     np.testing.assert_allclose(again.predict(seqs).type_proba, pred.type_proba, rtol=1e-6)
-    (folder / "gru-multitask.pt").write_bytes(b"corrupt")
-    with pytest.raises(ModelFileError, match="gru-multitask.pt"):
+    (folder / "gru-multitask.safetensors").write_bytes(b"corrupt")
+    with pytest.raises(ModelFileError, match="gru-multitask.safetensors"):
         load_ensemble(folder)
     (folder / "ensemble.json").write_text("{not json")
     with pytest.raises(ModelFileError, match="ensemble.json: not valid JSON"):

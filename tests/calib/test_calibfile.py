@@ -104,3 +104,90 @@ def test_projection_mismatch_is_detected(shared_data, tmp_path):
     path.write_bytes(pickle.dumps(raw))
     with pytest.raises(CalibrationFileError, match="projMatrix"):
         read_ccm_calibration(path)
+
+
+# --------------------------------------------------------------------------------------------
+# Untrusted files: a calibration pickle must not run code
+
+
+def _payloads(target):
+    """Pickles that create ``target`` when loaded by a plain unpickler, each naming another global."""
+    cmd = f"touch {target}"
+    code = f"open({str(target)!r}, 'w').close()"
+    return {
+        "os.system": f"cos\nsystem\n(V{cmd}\ntR.".encode(),
+        "posix.system": f"cposix\nsystem\n(V{cmd}\ntR.".encode(),
+        "builtins.exec": f"cbuiltins\nexec\n(V{code}\ntR.".encode(),
+        "builtins.eval": f"cbuiltins\neval\n(V{code}\ntR.".encode(),
+        "subprocess.Popen": f"csubprocess\nPopen\n((Vtouch\nV{target}\nltR.".encode(),
+        # functools.partial(os.system, cmd)(): the partial itself is refused first
+        "functools.partial": f"cfunctools\npartial\n(cos\nsystem\nV{cmd}\ntR(tR.".encode(),
+        # protocol 4 STACK_GLOBAL, hidden inside an otherwise valid-looking calibration list
+        "os.system (protocol 4)": pickle.dumps([{k: np.eye(3) for k in CCM_IMAGERS}, None, _Touch(cmd)], protocol=4),
+    }
+
+
+class _Touch:
+    def __init__(self, cmd):
+        self.cmd = cmd
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (self.cmd,))
+
+
+def test_the_malicious_payloads_are_live(tmp_path):
+    """Control: a plain unpickler runs them (so the refusal tests below can fail)."""
+    target = tmp_path / "ran"
+    for what, payload in _payloads(target).items():
+        try:
+            result = pickle.loads(payload)
+        except Exception:
+            result = None
+        if hasattr(result, "wait"):  # subprocess.Popen runs touch asynchronously
+            result.wait()
+        assert target.exists(), what
+        target.unlink()
+
+
+def test_malicious_pickles_are_refused_and_run_nothing(tmp_path):
+    target = tmp_path / "ran"
+    for what, payload in _payloads(target).items():
+        path = tmp_path / "evil_c1_calib.pickle"
+        path.write_bytes(payload)
+        with pytest.raises(CalibrationFileError, match="refused global") as err:
+            read_ccm_calibration(path)
+        refused = what.split()[0]
+        assert f"refused global {refused}" in str(err.value) or (
+            refused == "os.system" and "refused global posix.system" in str(err.value)), (what, err.value)
+        assert err.value.path == path and str(path) in str(err.value)
+        assert not target.exists(), what
+
+
+def test_restricted_unpickler_globals_are_those_of_the_real_files(shared_data, tmp_path):
+    """Every real file (protocol 0, numpy 1.x names) and this package's own writer (protocol 2,
+    numpy 2 names) loads, and each uses only globals of the allowlist."""
+    import io
+
+    from calib.calibfile import PICKLE_GLOBALS
+
+    class Recorder(pickle._Unpickler):
+        def find_class(self, module, name):
+            seen.add((module, name))
+            return super().find_class(module, name)
+
+    files = _all_real_pickles(shared_data)
+    write_ccm_calibration(tmp_path / "own_c1_calib.pickle", read_ccm_calibration(files[0]))
+    for path in files + [tmp_path / "own_c1_calib.pickle"]:
+        seen: set = set()
+        Recorder(io.BytesIO(path.read_bytes()), encoding="latin1").load()
+        assert seen and seen <= set(PICKLE_GLOBALS), (path, seen - set(PICKLE_GLOBALS))
+        read_ccm_calibration(path)
+
+
+def test_codecs_encode_only_latin1(tmp_path):
+    path = tmp_path / "c1.pickle"
+    path.write_bytes(b"c_codecs\nencode\n(Vx\nVrot13\ntR.")
+    with pytest.raises(CalibrationFileError, match="refused global _codecs.encode with encoding 'rot13'"):
+        read_ccm_calibration(path)

@@ -69,8 +69,8 @@ def test_train_eval_predict_on_embeddings(npy_root, tmp_path, capsys):
     rc = AudioTrain(npy_root, out=model, models=("et", "gru"), epochs=3, grid=(20,), threads=1, progress=False).run()
     out = capsys.readouterr()
     assert rc == 0, out.err
-    assert (model / "ensemble.json").is_file() and (model / "gru.pt").is_file()
-    assert (model / "et-embedding.joblib").is_file()
+    assert (model / "ensemble.json").is_file() and (model / "gru.safetensors").is_file()
+    assert (model / "et-embedding.skops").is_file()
     assert "0003_audio_vggish.npy: empty embedding" in out.err  # reported, skipped
 
     preds = tmp_path / "p.csv"
