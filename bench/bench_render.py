@@ -14,7 +14,7 @@ printed too: the development machine has two cores shared with other jobs, so wa
 overstates the cost on an idle machine; CPU time (``time.process_time``, all threads) is the
 steadier measure.
 
-Then renders a wall facing ir1 of the real c1 calibration (a 320x160 centre crop at the real
+Then renders, with the clean sensor (``SensorConfig.ideal()``), a wall facing ir1 of the real c1 calibration (a 320x160 centre crop at the real
 focal length) at several distances and prints the measured depth standard deviation and mean
 against ``sqrt(sigma_z^2 + 1/12) mm`` (stereo model plus 1 mm quantisation), in the ir1 frame
 and registered to the rgb imager (there against the exact rgb z of each pixel and
@@ -62,7 +62,8 @@ def noise_table(view: View, distances=(0.5, 1.0, 1.5, 2.0, 3.0)) -> None:
              intrinsics={"rgb": crop("rgb", 320, 160), "ir1": crop("ir1", 400, 200),
                          "ir2": crop("ir2", 400, 200)})
     cam, rgb = v.camera("ir1"), v.camera("rgb")
-    sensor = SensorConfig()
+    # The stereo model is the clean sensor's (the realistic one adds a smooth error on top).
+    sensor = SensorConfig.ideal()
     print(f"\ndepth on a wall facing ir1 (f = {cam.K[0, 0]:.1f} px, B = {sensor.baseline} m, "
           f"subpixel = {sensor.subpixel} px), 3 frames; ir1: 400x200 in the ir1 frame, "
           f"rgb: 320x160 registered to rgb (vs the exact z of each rgb pixel):")

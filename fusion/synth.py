@@ -19,10 +19,11 @@ import numpy as np
 
 from audio.synthesis import ContainerAcoustics, ccm_filling_combinations, synthesize_clip
 from calib.calibfile import read_ccm_calibration
-from calib.camera import Intrinsics, Rig, View, look_at
+from calib.camera import Intrinsics, Rig, View
 from recon.synthetic.containers import CCM_CONTAINERS, BoxContainer, Container, random_container
 from recon.synthetic.render import render_recording, set_ray_casting_threads
-from recon.synthetic.scene import D435_IMAGER_OFFSETS, random_rig, random_scene
+from recon.synthetic.scene import random_board_frame, random_rig, random_scene, rig_in_frame
+from recon.synthetic.sensor import SensorConfig
 
 from .ccm import write_annotations, write_recording
 from .mass import FILLING_DENSITIES, FILLING_TYPES, LEVEL_FRACTIONS, filling_mass
@@ -33,6 +34,7 @@ __all__ = [
     "container_acoustics",
     "container_material_density",
     "ccm_like_rig",
+    "median_rig",
     "load_rig",
     "synthesize_recordings",
 ]
@@ -68,6 +70,16 @@ class SynthConfig:
     """RGB and IR as mp4 (as CCM) or lossless PNG folders."""
     audio_duration: tuple[float, float] | None = None
     """Range of clip durations (s); default: the synthesiser's own."""
+    sensor: Literal["realistic", "ideal"] = "realistic"
+    """Sensor model: ``SensorConfig()`` (fitted to the real CCM frames: correlated depth error,
+    depth scale error, edge ramps, registration offset, dot lattice, coarse noise) or
+    ``SensorConfig.ideal()`` (the clean sensor, for exact answers)."""
+    calibration: Literal["realistic", "exact"] = "realistic"
+    """``realistic``: the written rig's world is a calibration board frame 4-6 cm below the table
+    top and tilted 1-2.2 degrees from it (as in the real CCM calibrations), and each fixed view's
+    written extrinsics are off by up to 0.4 degrees and 4 mm from the cameras that rendered it;
+    ``exact``: the table top is the written world's z = 0 and the extrinsics are exact.
+    ``_gt/<id>/scene.json`` records both (and the poses are in the written world's frame)."""
     first_id: int = 0
     """Id of the first recording."""
 
@@ -108,34 +120,100 @@ def container_acoustics(container: Container) -> ContainerAcoustics:
 # Rigs
 
 
-def ccm_like_rig() -> Rig:
-    """A built-in rig laid out as CCM's: two side views and a robot view of the table, and a
-    worn view without extrinsics; D435-like intrinsics at 1280x720.
+# Per fixed view and imager: the world-to-camera rotation (Rodrigues vector), the camera centre
+# in the world (m) and fx, fy, cx, cy (px, 1280x720) that median_rig gives for the six real CCM
+# calibrations in ../shared/data (ccm_id12_0000/calib; ccm_calibrations id10_0000, id10_0041,
+# id11_0000, id11_0083, id12_0059: two distinct set-ups, three each), rounded (1e-5 rad, 0.1 mm,
+# 0.1 px). tests/fusion/test_synth.py recomputes them from the files.
+_CCM_MEDIAN_RIG: dict[str, dict[str, tuple[tuple[float, float, float], tuple[float, float, float],
+                                         tuple[float, float, float, float]]]] = {
+    "c1": {
+        "rgb": ((0.39967, 2.21055, -1.82897), (0.8737, 1.3559, 0.6720), (923.6, 923.5, 649.8, 361.2)),
+        "ir1": ((0.40298, 2.21242, -1.83762), (0.8597, 1.3613, 0.6718), (638.8, 638.8, 632.0, 342.3)),
+        "ir2": ((0.40298, 2.21242, -1.83762), (0.8132, 1.3791, 0.6721), (638.8, 638.8, 632.0, 342.3)),
+    },
+    "c2": {
+        "rgb": ((0.30386, -2.27329, 1.90047), (-0.3442, 1.3601, 0.6364), (925.4, 925.8, 649.7, 359.5)),
+        "ir1": ((0.28697, -2.27273, 1.90908), (-0.3584, 1.3559, 0.6360), (633.8, 633.8, 627.1, 343.9)),
+        "ir2": ((0.28697, -2.27273, 1.90908), (-0.4067, 1.3435, 0.6361), (633.8, 633.8, 627.1, 343.9)),
+    },
+    "c3": {
+        "rgb": ((0.06427, 2.31880, -2.05104), (0.3063, 0.8015, 0.2734), (922.8, 922.7, 640.1, 354.5)),
+        "ir1": ((0.06248, 2.31249, -2.04452), (0.2917, 0.8020, 0.2733), (642.2, 642.2, 639.8, 342.6)),
+        "ir2": ((0.06248, 2.31249, -2.04452), (0.2418, 0.8053, 0.2740), (642.2, 642.2, 639.8, 342.6)),
+    },
+}
 
-    Camera positions and focal lengths are round numbers near the real CCM set-up; use
+
+def _rodrigues(r) -> np.ndarray:
+    r = np.asarray(r, float)
+    a = float(np.linalg.norm(r))
+    if a < 1e-12:
+        return np.eye(3)
+    k = r / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def _rotation_vector(R: np.ndarray) -> np.ndarray:
+    a = float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    if a < 1e-12:
+        return np.zeros(3)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(a))
+    return w * a
+
+
+def median_rig(rigs) -> Rig:
+    """The representative rig of several calibrations of one set-up.
+
+    Each posed view and imager gets the chordal mean of the rotations (the nearest rotation to
+    their sum), the median of the camera centres and the median intrinsic matrix; views posed
+    in none of ``rigs`` keep the first rig's intrinsics without extrinsics.
+
+    Parameters
+    ----------
+    rigs : sequence of Rig
+        With the same view names and imagers.
+    """
+    rigs = list(rigs)
+    views = {}
+    for v0 in rigs[0]:
+        posed = [r[v0.name] for r in rigs if v0.name in r.names and r[v0.name].has_extrinsics]
+        if not posed:
+            views[v0.name] = View(v0.name, v0.intrinsics)
+            continue
+        intr, extr = {}, {}
+        for imager in v0.imagers:
+            cams = [v.camera(imager) for v in posed]
+            U, _, Vt = np.linalg.svd(sum(c.R for c in cams))
+            R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+            C = np.median([c.center for c in cams], axis=0)
+            i0 = v0.intrinsics[imager]
+            intr[imager] = Intrinsics(K=np.median([c.K for c in cams], axis=0), width=i0.width, height=i0.height)
+            extr[imager] = (R, -R @ C)
+        views[v0.name] = View(v0.name, intr, extr)
+    return Rig(views)
+
+
+def ccm_like_rig() -> Rig:
+    """The built-in rig: the real CCM set-up's two side views (c1, c2), the robot's view (c3)
+    and a worn view without extrinsics (c4).
+
+    The poses and intrinsics are the median of the six real CCM calibrations in
+    ``../shared/data`` (:func:`median_rig`, rounded; the worn view takes c1's intrinsics), so
+    every fixed view looks at the handover region from where the real cameras do: c1 and c2
+    high on either side, c3 low, all from ``y ~ +0.8..1.4 m`` looking along ``-y``. Use
     :func:`load_rig` for a real calibration.
     """
-    rgb = Intrinsics(K=np.array([[920.0, 0, 640.0], [0, 920.0, 360.0], [0, 0, 1]]), width=1280, height=720)
-    ir = Intrinsics(K=np.array([[640.0, 0, 640.0], [0, 640.0, 360.0], [0, 0, 1]]), width=1280, height=720)
-    intr = {"rgb": rgb, "ir1": ir, "ir2": ir}
     views = {}
-    for name, eye, target in (
-        ("c1", (0.85, 1.35, 0.65), (0.0, 0.1, 0.15)),
-        ("c2", (-0.35, 1.35, 0.63), (0.0, 0.1, 0.15)),
-        ("c3", (0.30, -0.80, 0.27), (0.0, 0.1, 0.15)),
-    ):
-        R, t = look_at(np.array(eye), np.array(target))
-        ir1_to_world = np.eye(4)
-        ir1_to_world[:3, :3] = R.T
-        ir1_to_world[:3, 3] = eye
-        extr = {}
-        for imager in intr:
-            off = np.eye(4)
-            off[:3, 3] = D435_IMAGER_OFFSETS[imager]
-            w2c = np.linalg.inv(ir1_to_world @ off)
-            extr[imager] = (w2c[:3, :3], w2c[:3, 3])
+    for name, imagers in _CCM_MEDIAN_RIG.items():
+        intr, extr = {}, {}
+        for imager, (rvec, centre, (fx, fy, cx, cy)) in imagers.items():
+            intr[imager] = Intrinsics(K=np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), width=1280, height=720)
+            R = _rodrigues(rvec)
+            extr[imager] = (R, -R @ np.asarray(centre))
         views[name] = View(name=name, intrinsics=intr, extrinsics=extr)
-    views["c4"] = View(name="c4", intrinsics=intr, extrinsics=None)
+    views["c4"] = View(name="c4", intrinsics=views["c1"].intrinsics, extrinsics=None)
     return Rig(views)
 
 
@@ -216,7 +294,7 @@ def _annotation_row(rid: int, d: _Drawn, scene) -> dict:
     }
 
 
-def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) -> None:
+def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, p: "Prepared") -> None:
     import cv2
 
     out = gt / rid
@@ -234,7 +312,9 @@ def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) 
     fill = d.container.filling_mesh(scene.filling_fraction)
     if fill is not None:
         fill.export(out / "filling.ply")
-    np.save(out / "container_poses.npy", np.asarray(scene.poses))
+    # Poses in the written rig's world (the board frame): estimators and ground truth share it.
+    B = p.board_from_table
+    np.save(out / "container_poses.npy", B @ np.asarray(scene.poses))
     info = {
         "container": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(d.container).items()},
         "container class": type(d.container).__name__,
@@ -246,7 +326,13 @@ def _write_ground_truth(gt: Path, rid: str, d: _Drawn, scene, frames, rig: Rig) 
         "scenario": d.scenario,
         "held": bool(scene.held),
         "rig_jittered": d.jittered,
-        "head_pose_ir1_to_world": np.asarray(scene.head_pose).tolist(),
+        "head_pose_ir1_to_world": (B @ np.asarray(scene.head_pose)).tolist(),
+        "frame": "the written calibration's world (the board); the scene was built with the table top "
+                 "at z = 0 and moved there by calibration.board_from_table",
+        "calibration": _calibration_record(p),
+        "sensor": {"preset": "ideal" if p.sensor == SensorConfig.ideal() else
+                   ("realistic" if p.sensor == SensorConfig() else "custom"),
+                   "views": {view: seq[0].sensor_state for view, seq in frames.items() if seq}},
     }
     (out / "scene.json").write_text(json.dumps(info, indent=1))
 
@@ -262,10 +348,46 @@ def _base_rig(calib: Path | None) -> Rig:
     return _BASE_RIGS[key]
 
 
-def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int) -> tuple[dict, dict]:
-    """Draw, render and write recording ``k`` of the set; returns its annotation row and the
-    seconds spent per stage. Everything comes from the stream ``(seed, k)``."""
-    t0 = time.perf_counter()
+CALIBRATION_ERROR = {"angle_deg": 0.4, "shift_m": 0.004}
+"""Largest error of each fixed view's written extrinsics (``calibration="realistic"``): a rigid
+move of the device about its ir1 centre, as :func:`~recon.synthetic.scene.random_rig` draws it."""
+
+
+@dataclass
+class Prepared:
+    """One recording of a set, drawn but not rendered (:func:`prepare_recording`).
+
+    Attributes
+    ----------
+    drawn : _Drawn
+    scene : Scene
+        Built with the table top at z = 0 (the scene's own frame).
+    written_rig : Rig
+        What the recording's calibration files say (the board's world frame), at full size.
+    render_rig : Rig
+        The cameras that really made the images, in the scene's frame.
+    board_from_table : (4, 4) float
+        Scene (table) frame to the written world.
+    true_rig : Rig
+        The cameras that made the images, in the written world.
+    sensor : SensorConfig
+    rng : numpy Generator
+        The recording's stream, where rendering goes on.
+    """
+
+    drawn: "_Drawn"
+    scene: object
+    written_rig: Rig
+    render_rig: Rig
+    board_from_table: np.ndarray
+    true_rig: Rig
+    sensor: SensorConfig
+    rng: np.random.Generator
+
+
+def prepare_recording(config: SynthConfig, k: int) -> Prepared:
+    """Draw recording ``k`` of the set ``config`` (scene, rigs, calibration errors) from the
+    stream ``(seed, k)``, as :func:`synthesize_recordings` does before it renders."""
     base = _base_rig(config.calib)
     rng = np.random.default_rng([config.seed, k])
     d = _draw(rng, k, config)
@@ -280,8 +402,56 @@ def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int)
     rig = base
     if rng.random() < config.rig_jitter:
         rig, d.jittered = random_rig(rng, base), True
+    if config.calibration == "realistic":
+        board = random_board_frame(rng)
+        true_rig = random_rig(rng, rig, max_angle_deg=CALIBRATION_ERROR["angle_deg"],
+                              max_shift=CALIBRATION_ERROR["shift_m"])
+    elif config.calibration == "exact":
+        board, true_rig = np.eye(4), rig
+    else:
+        raise ValueError(f"SynthConfig.calibration must be 'realistic' or 'exact', got {config.calibration!r}")
+    if config.sensor == "realistic":
+        sensor = SensorConfig()
+    elif config.sensor == "ideal":
+        sensor = SensorConfig.ideal()
+    else:
+        raise ValueError(f"SynthConfig.sensor must be 'realistic' or 'ideal', got {config.sensor!r}")
+    return Prepared(d, scene, rig, rig_in_frame(true_rig, board), board, true_rig, sensor, rng)
+
+
+def _calibration_record(p: Prepared) -> dict:
+    """How the written calibration differs from the cameras that made the images."""
+    views = {}
+    for v in p.written_rig.posed_views():
+        w, t = v.camera("ir1"), p.true_rig[v.name].camera("ir1")
+        dR = t.R @ w.R.T
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        views[v.name] = {
+            "rotation_error_deg": angle,
+            "centre_error_m": (t.center - w.center).tolist(),
+            "true_world_to_camera": {im: np.vstack([np.column_stack([c.R, c.t]), [0, 0, 0, 1]]).tolist()
+                                     for im in v.imagers for c in [p.true_rig[v.name].camera(im)]},
+        }
+    B = p.board_from_table
+    n = B[:3, :3] @ np.array([0, 0, 1.0])
+    return {
+        "board_from_table": B.tolist(),
+        # n . x + d = 0 for the table top in the written world.
+        "table_plane": {"normal": n.tolist(), "d": float(-n @ B[:3, 3]),
+                        "tilt_deg": float(np.degrees(np.arccos(np.clip(n[2], -1, 1))))},
+        "views": views,
+    }
+
+
+def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int) -> tuple[dict, dict]:
+    """Draw, render and write recording ``k`` of the set; returns its annotation row and the
+    seconds spent per stage. Everything comes from the stream ``(seed, k)``."""
+    t0 = time.perf_counter()
+    p = prepare_recording(config, k)
+    d, scene, rng, rig = p.drawn, p.scene, p.rng, p.written_rig
     t1 = time.perf_counter()
-    frames = render_recording(scene, rig, rng=rng, scale=config.scale, workers=render_threads)
+    frames = render_recording(scene, p.render_rig, rng=rng, sensor=p.sensor, scale=config.scale,
+                              workers=render_threads)
     t2 = time.perf_counter()
     # The rig that estimators see: the calibrated views, and c4 without extrinsics as in CCM.
     written_rig = Rig({v.name: (v if v.has_extrinsics else View(v.name, v.intrinsics)) for v in rig})
@@ -314,7 +484,7 @@ def _synthesize_one(out: Path, config: SynthConfig, k: int, render_threads: int)
     }
     rid = write_recording(out, rid_int, rig=written_rig, frames=stream_frames,
                           audio=audio, video=config.video)
-    _write_ground_truth(out / "_gt", rid, d, scene, frames, written_rig)
+    _write_ground_truth(out / "_gt", rid, d, scene, frames, p)
     t4 = time.perf_counter()
     seconds = {"scene": t1 - t0, "render": t2 - t1, "audio": t3 - t2, "write": t4 - t3}
     return _annotation_row(rid_int, d, scene), seconds

@@ -184,11 +184,65 @@ def depth_edges(zz, nb, keep):
 
 
 @_jit
+def edge_ramp(zz, disp, d_max, d_min, r, keep, fb, u_cell, cw, cell, invalid, lone):
+    """Mixed pixels at depth edges: a valid pixel (disparity ``disp``, 0 where invalid) whose
+    (2 r + 1)^2 window holds a surface nearer than ``keep`` times its depth (window maximum
+    ``d_max``) or farther than its depth over ``keep`` (window minimum ``d_min``) takes the
+    mean disparity of the window's valid pixels, or none where its cell's ``u_cell`` (cells of
+    ``cell`` px, ``cw`` per row) is below ``invalid``; then drops the valid pixels whose four
+    neighbours all differ from them by more than ``lone`` (m); returns the new (h, w) depths
+    (inf: invalid). The window sums run in a fixed order (no reassociation)."""
+    h, w = zz.shape
+    out = zz.copy()
+    inf = np.float32(np.inf)
+    zero = np.float32(0)
+    for y in range(h):
+        cy = (y // cell) * cw
+        y0, y1 = max(y - r, 0), min(y + r + 1, h)
+        for x in range(w):
+            z = zz[y, x]
+            d = disp[y, x]
+            if z < inf and (d_max[y, x] * keep > d or d_min[y, x] < d * keep):
+                if u_cell[cy + x // cell] < invalid:
+                    out[y, x] = inf
+                else:
+                    total = zero
+                    count = zero
+                    for yy in range(y0, y1):
+                        for xx in range(max(x - r, 0), min(x + r + 1, w)):
+                            q = disp[yy, xx]
+                            if q > zero:
+                                total += q
+                                count += np.float32(1)
+                    out[y, x] = fb / (total / count)
+    # A pixel unlike all four neighbours (a ramp's corner, a finger's tip, a surface seen at
+    # grazing incidence) is dropped, as the D435's own filters drop isolated depths: the real
+    # CCM depth has no flying pixels. Decided on the depths before this pass.
+    dropped = np.zeros((h, w), np.bool_)
+    lim = lone
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            z = out[y, x]
+            if z < inf:
+                if (abs(out[y - 1, x] - z) > lim and abs(out[y + 1, x] - z) > lim
+                        and abs(out[y, x - 1] - z) > lim and abs(out[y, x + 1] - z) > lim):
+                    dropped[y, x] = True
+    for y in range(h):
+        for x in range(w):
+            if dropped[y, x]:
+                out[y, x] = inf
+    return out
+
+
+@_jit
 def depth_counts(zz, nb, edges, u_edge, a_edge, flying, edge_invalid, fb, subpixel, normal, uniform,
-                 dropout, depth_unit):
+                 dropout, depth_unit, lowfreq, growth, fb_out):
     """Quantised noisy depth counts (uint16, 0: invalid) of valid depths ``zz`` (inf: invalid):
-    flying pixels and dropouts at ``edges``, disparity noise, random dropouts; see
-    ``sensor.depth_from_range`` (the random numbers are its pool's)."""
+    flying pixels and dropouts at ``edges``, disparity noise (white, plus the smooth ``lowfreq``
+    (n,) px unless it is empty), holes (a pixel with ``uniform`` below ``dropout`` and each of
+    its 4-neighbours with probability ``growth``); see ``sensor.depth_from_range`` (the random
+    numbers are its pool's). ``fb``: focal length times baseline; ``fb_out``: what the device
+    takes it for when it turns disparity into depth (``fb`` times its depth scale)."""
     z = zz.reshape(-1).copy()
     near = nb.reshape(-1)
     inf = np.float32(np.inf)
@@ -198,14 +252,52 @@ def depth_counts(zz, nb, edges, u_edge, a_edge, flying, edge_invalid, fb, subpix
             z[i] = near[i] + a_edge[k] * (z[i] - near[i])
         elif u_edge[k] < flying + edge_invalid:
             z[i] = inf
-    out = np.empty(z.size, np.uint16)
+    n = z.size
+    out = np.empty(n, np.uint16)
     one, top = np.float32(1), np.float32(65535)
-    for i in range(z.size):
+    smooth = lowfreq.size == n
+    for i in range(n):
         d = fb / z[i] + subpixel * normal[i]
-        c = np.float32(np.rint(fb / d / depth_unit))
-        ok = (z[i] < inf) & (d > 0) & (uniform[i] >= dropout)
+        if smooth:
+            d += lowfreq[i]
+        c = np.float32(np.rint(fb_out / d / depth_unit))
+        ok = (z[i] < inf) & (d > 0)
         out[i] = np.uint16(min(max(c, one), top)) if ok else np.uint16(0)
+    h, w = zz.shape
+    for i in range(n):
+        if uniform[i] < dropout:
+            out[i] = 0
+            if growth > 0:
+                y, x = i // w, i % w
+                # Further numbers of the same pool, away from this pixel's.
+                if x > 0 and uniform[(i + 7919) % n] < growth:
+                    out[i - 1] = 0
+                if x < w - 1 and uniform[(i + 15737) % n] < growth:
+                    out[i + 1] = 0
+                if y > 0 and uniform[(i + 23719) % n] < growth:
+                    out[i - w] = 0
+                if y < h - 1 and uniform[(i + 31667) % n] < growth:
+                    out[i + w] = 0
     return out.reshape(zz.shape)
+
+
+@_jit
+def drop_isolated(counts, lone):
+    """Depth counts (h, w) uint16 without the valid pixels whose four neighbours all differ
+    from them by more than ``lone`` counts (decided on the input)."""
+    h, w = counts.shape
+    out = counts.copy()
+    lim = np.float32(lone)
+    for y in range(1, h - 1):
+        for x in range(1, w - 1):
+            c = counts[y, x]
+            if c == 0:
+                continue
+            z = np.float32(c)
+            if (abs(np.float32(counts[y - 1, x]) - z) > lim and abs(np.float32(counts[y + 1, x]) - z) > lim
+                    and abs(np.float32(counts[y, x - 1]) - z) > lim and abs(np.float32(counts[y, x + 1]) - z) > lim):
+                out[y, x] = 0
+    return out
 
 
 # -- shading (render._Imager) ---------------------------------------------------------------------
@@ -454,6 +546,44 @@ def add_noise_u8(img, noise):
     for i in range(img.size):
         out[i] = np.uint8(min(max(np.int32(img[i]) + np.int32(noise[i]), 0), 255))
     return out
+
+
+@_jit
+def finish_u8(img, noise, gain, field):
+    """8-bit image (n,) of an int16 image times ``gain`` (n,) float32 (vignetting; none if
+    empty), plus white int16 ``noise`` and float32 ``field`` (n,) (coarse noise; none if
+    empty), rounded and clipped to 0..255."""
+    n = img.size
+    out = np.empty(n, np.uint8)
+    zero, top = np.float32(0), np.float32(255)
+    has_gain = gain.size == n
+    has_field = field.size == n
+    for i in range(n):
+        v = np.float32(img[i])
+        if has_gain:
+            v *= gain[i]
+        v += np.float32(noise[i])
+        if has_field:
+            v += field[i]
+        out[i] = np.uint8(min(max(np.rint(v), zero), top))
+    return out
+
+
+@_jit
+def disparity_of(zz, fb):
+    """Disparity ``fb / z`` (0 where invalid) and the same with 1e9 where invalid, (h, w)
+    float32 each."""
+    disp = np.empty_like(zz)
+    far = np.empty_like(zz)
+    inf = np.float32(np.inf)
+    for i in range(zz.shape[0]):
+        for j in range(zz.shape[1]):
+            z = zz[i, j]
+            good = z < inf
+            d = fb / z
+            disp[i, j] = d if good else np.float32(0)
+            far[i, j] = d if good else np.float32(1e9)
+    return disp, far
 
 
 # -- ray casting (render._Geometry) ---------------------------------------------------------------

@@ -24,6 +24,9 @@ from typing import Literal, Union
 import numpy as np
 import trimesh
 
+# The generic solids live in recon.meshes: the reconstruction uses them too.
+from ..meshes import frustum_volume, polygon_area_factor, revolve_profile
+
 __all__ = [
     "ContainerKind",
     "RoundContainer",
@@ -43,43 +46,6 @@ PROFILE_POINTS = 16
 """Segments used to sample a curved wall (flare != 0, stemmed bowls) into the profile polyline."""
 
 Color = tuple[float, float, float]
-
-
-def polygon_area_factor(segments: int) -> float:
-    """Area of a regular ``segments``-gon inscribed in the unit circle, divided by pi.
-
-    A revolved polyline mesh with ``segments`` sections has exactly this fraction of the volume
-    of the smooth solid of revolution (each ring is a regular polygon and each band between two
-    rings is a frustum of similar polygons).
-    """
-    n = int(segments)
-    return float(n * np.sin(2 * np.pi / n) / (2 * np.pi))
-
-
-def frustum_volume(r0: np.ndarray, r1: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Volume of circular frustums with radii ``r0``, ``r1`` (m) and height ``h`` (m), m^3."""
-    r0, r1, h = np.asarray(r0, float), np.asarray(r1, float), np.asarray(h, float)
-    return np.pi * h / 3.0 * (r0 * r0 + r0 * r1 + r1 * r1)
-
-
-def _revolve(profile: np.ndarray, segments: int) -> trimesh.Trimesh:
-    """Revolve a closed counter-clockwise ``(r, z)`` polygon into a watertight solid."""
-    profile = np.asarray(profile, dtype=np.float64)
-    if not np.allclose(profile[0], profile[-1]):
-        profile = np.vstack([profile, profile[:1]])
-    # Coincident neighbours (a joint landing on a sample) would leave zero-area slivers.
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(profile, axis=0), axis=1) > 1e-5])
-    keep[-1] = True
-    profile = profile[keep]
-    # Shoelace sign: revolve keeps normals outward only for counter-clockwise loops.
-    x, y = profile[:, 0], profile[:, 1]
-    area2 = np.sum(x[:-1] * y[1:] - x[1:] * y[:-1])
-    if area2 <= 0:
-        raise ValueError("profile must be a counter-clockwise (r, z) loop")
-    mesh = trimesh.creation.revolve(profile, sections=int(segments))
-    if not mesh.is_volume:
-        raise RuntimeError("revolved profile is not a watertight volume (degenerate profile?)")
-    return mesh
 
 
 def _volume_below(profile: np.ndarray, z: float) -> float:
@@ -367,17 +333,17 @@ class RoundContainer:
 
     def solid_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight mesh of the material, revolved from one closed profile."""
-        return _revolve(self.solid_profile(), segments or self.segments)
+        return revolve_profile(self.solid_profile(), segments or self.segments)
 
     def outer_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight mesh of the outer envelope, closed by the rim's plane."""
         outer = self.outer_profile()
         loop = np.vstack([[[0.0, 0.0]], outer, [[0.0, outer[-1, 1]]], [[0.0, 0.0]]])
-        return _revolve(loop, segments or self.segments)
+        return revolve_profile(loop, segments or self.segments)
 
     def cavity_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight mesh of the cavity up to the rim."""
-        return _revolve(_close_cavity(self.cavity_profile()), segments or self.segments)
+        return revolve_profile(_close_cavity(self.cavity_profile()), segments or self.segments)
 
     def filling_mesh(
         self, fraction: float, *, segments: int | None = None, inset: float = 0.0
@@ -403,7 +369,7 @@ class RoundContainer:
             prof = prof[(prof[:, 1] < z - 1e-12) | (np.arange(len(prof)) == len(prof) - 1)]
             keep = np.concatenate([[True], prof[1:, 0] > 0]) | (np.arange(len(prof)) == len(prof) - 1)
             prof = prof[keep]
-        return _revolve(_close_cavity(prof), segments or self.segments)
+        return revolve_profile(_close_cavity(prof), segments or self.segments)
 
 
 @dataclass(frozen=True)

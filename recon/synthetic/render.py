@@ -32,17 +32,17 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 import open3d as o3d
 import trimesh
 
-from calib.camera import Camera, Rig, View
+from calib.camera import Camera, Intrinsics, Rig, View
 
 from .scene import D435_PROJECTOR_OFFSET, Scene, SceneObject, rig_for_scene
-from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range
+from .sensor import NoisePool, SensorConfig, align_depth, depth_from_range, draw_sensor_state
 
 __all__ = [
     "RenderedFrame",
@@ -51,6 +51,7 @@ __all__ = [
     "render_recording",
     "iter_recording",
     "set_ray_casting_threads",
+    "container_visibility",
 ]
 
 _ROLES = {"static": 0, "container": 1, "filling": 2, "hand": 3, "arm": 3}
@@ -75,6 +76,9 @@ class RenderedFrame:
         Visible container (and its filling): the first surface along the pixel's ray.
     amodal_rgb, amodal_ir1, amodal_ir2 : (h, w) bool
         Full container silhouette, ignoring occluders.
+    sensor_state : dict
+        What the view's sensor drew for the recording (:meth:`SensorState.record
+        <recon.synthetic.sensor.SensorState.record>`: depth scale, registration offset, ...).
     """
 
     view: str
@@ -89,6 +93,7 @@ class RenderedFrame:
     amodal_rgb: np.ndarray
     amodal_ir1: np.ndarray
     amodal_ir2: np.ndarray
+    sensor_state: dict = field(default_factory=dict)
 
     def mask(self, imager: Literal["rgb", "ir1", "ir2"], *, amodal: bool = False) -> np.ndarray:
         """The visible (or amodal) container mask of one imager."""
@@ -508,7 +513,7 @@ class _Shader:
         self.sensor = sensor
         # The projector's centre in the world, for its incidence on the surfaces.
         centre = -projector_w2p[:3, :3].T @ projector_w2p[:3, 3]
-        img, x0, y0, res = _dot_table()
+        img, x0, y0, res = _dot_table(sensor.dot_pattern)
         f32 = np.float32
         self.arrays = (_LUM, self.light.astype(np.float32), f32(self.ambient),
                        np.ascontiguousarray(projector_w2p[:3], np.float32), centre.astype(np.float32),
@@ -873,6 +878,18 @@ class ViewRenderer:
         self.imagers = {k: _Imager(k, cams[k], static, shader, scene) for k in ("ir2", "ir1", "rgb")}
         self._frames = _frames if _frames is not None else {}
         self._corners = _attached_corners(scene)
+        # The view's sensor errors for this recording, drawn before any noise.
+        self.state = draw_sensor_state(sensor, rng, (ir1.height, ir1.width), focal=float(ir1.K[0, 0]))
+        rgb = cams["rgb"]
+        du, dv = self.state.registration_offset
+        if du or dv:  # register to an rgb imager whose principal point is off by (du, dv)
+            K = np.array(rgb.K)
+            K[0, 2] += du
+            K[1, 2] += dv
+            self._register_to = rgb.with_intrinsics(Intrinsics(K=K, width=rgb.width, height=rgb.height,
+                                                                 dist=rgb.intrinsics.dist))
+        else:
+            self._register_to = rgb
         n_max = max(im.n * (3 if im.kind == "rgb" else 1) for im in self.imagers.values())
         if _pool is not None and _pool.size >= n_max:
             self.pool = _pool.fork(rng)
@@ -965,22 +982,52 @@ class ViewRenderer:
             invalid |= ~vis
         th = np.flatnonzero(through1)
         if th.size:
-            invalid[th[self.pool.uniform(th.size) < cfg.through_dropout]] = True
+            cell = int(round(cfg.through_cell * self.state.px_scale))
+            if cell > 1:  # in patches, as the D435 loses depth behind glass
+                cw = im1.w // cell + 1
+                u = self.pool.uniform(cw * (im1.h // cell + 1))
+                r, c = np.divmod(th, im1.w)
+                invalid[th[u[(r // cell) * cw + c // cell] < cfg.through_dropout]] = True
+            else:
+                invalid[th[self.pool.uniform(th.size) < cfg.through_dropout]] = True
         depth = depth_from_range(z1.reshape(im1.h, im1.w), focal=float(im1.cam.K[0, 0]), config=cfg,
-                                 pool=self.pool, invalid=invalid.reshape(im1.h, im1.w))
-        if cfg.depth_registration == "rgb":
-            depth = align_depth(depth, im1.cam, imc.cam, depth_unit=cfg.depth_unit,
-                                same_surface=cfg.edge_jump)
-
+                                 pool=self.pool, invalid=invalid.reshape(im1.h, im1.w), state=self.state)
         from . import _kernels
 
-        def finish(img, im, sigma):
-            noisy = _kernels.add_noise_u8(img.reshape(-1), self.pool.int_normal(img.size, sigma))
+        if cfg.depth_registration == "rgb":
+            depth = align_depth(depth, im1.cam, self._register_to, depth_unit=cfg.depth_unit,
+                                same_surface=cfg.edge_jump)
+            if cfg.lone_jump > 0:  # registering a ramp leaves lone in-between pixels: the same filter
+                depth = _kernels.drop_isolated(depth, np.float32(cfg.lone_jump / cfg.depth_unit))
+
+        def finish(img, im, sigma, coarse):
+            ch = 3 if im.kind == "rgb" else 1
+            white = self.pool.int_normal(img.size, sigma)
+            vig = cfg.rgb_vignetting if im.kind == "rgb" else cfg.ir_vignetting
+            if coarse <= 0 and vig <= 0:
+                noisy = _kernels.add_noise_u8(img.reshape(-1), white)
+            else:
+                import cv2
+
+                field = np.zeros(0, np.float32)
+                if coarse > 0:  # a coarse grid of noise, bilinearly interpolated (cv2: fast)
+                    cell = max(cfg.noise_cell * self.state.px_scale, 1.0)
+                    cw, chh = max(int(round(im.w / cell)), 2), max(int(round(im.h / cell)), 2)
+                    grid = (self.pool.normal(cw * chh) * np.float32(coarse)).reshape(chh, cw, 1)
+                    if ch > 1:
+                        # Mostly luma (the same in the three colours: video keeps chroma at low
+                        # resolution), so that a pixel is sometimes identical in two frames.
+                        chroma = self.pool.normal(cw * chh * ch).reshape(chh, cw, ch)
+                        grid = np.ascontiguousarray(grid + chroma * np.float32(cfg.rgb_noise_chroma))
+                    # Straight to the image size: cells of im.w / cw ~ cell px, no copy.
+                    field = cv2.resize(grid, (im.w, im.h), interpolation=cv2.INTER_LINEAR).reshape(-1)
+                noisy = _kernels.finish_u8(img.reshape(-1), white, _vignette(im.w, im.h, ch, vig), field)
             return noisy.reshape((im.h, im.w, 3) if im.kind == "rgb" else (im.h, im.w))
 
-        for key, img, im, sigma in (("rgb", imgc, imc, cfg.rgb_noise), ("ir1", img1, im1, cfg.ir_noise),
-                                    ("ir2", img2, im2, cfg.ir_noise)):
-            out[key] = finish(img, im, sigma)
+        for key, img, im, sigma, coarse in (("rgb", imgc, imc, cfg.rgb_noise, cfg.rgb_noise_coarse),
+                                            ("ir1", img1, im1, cfg.ir_noise, cfg.ir_noise_coarse),
+                                            ("ir2", img2, im2, cfg.ir_noise, cfg.ir_noise_coarse)):
+            out[key] = finish(img, im, sigma, coarse)
         masks = {}
         for key, role, am, im in (("rgb", rolec, amc, imc), ("ir1", role1, am1, im1),
                                   ("ir2", role2, am2, im2)):
@@ -988,7 +1035,27 @@ class ViewRenderer:
             masks[f"mask_{key}"] = visible.reshape(im.h, im.w)
             masks[f"amodal_{key}"] = am.reshape(im.h, im.w)
         return RenderedFrame(view=self.view.name, frame=frame, rgb=out["rgb"], ir1=out["ir1"],
-                             ir2=out["ir2"], depth=depth, **masks)
+                             ir2=out["ir2"], depth=depth, sensor_state=self.state.record(), **masks)
+
+
+_VIGNETTES: dict = {}
+
+
+def _vignette(w: int, h: int, channels: int, strength: float) -> np.ndarray:
+    """(h * w * channels,) float32 gain, 1 at the centre and ``1 - strength`` in the corners
+    (quadratic in the radius); empty (no vignetting) for strength 0. Cached."""
+    if strength <= 0:
+        return np.zeros(0, np.float32)
+    key = (w, h, channels, strength)
+    if key not in _VIGNETTES:
+        y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((x - (w - 1) / 2) / (w / 2)) ** 2 + ((y - (h - 1) / 2) / (h / 2)) ** 2
+        g = np.repeat((1 - strength * r2 / 2).astype(np.float32).reshape(-1), channels)
+        g.setflags(write=False)
+        if len(_VIGNETTES) > 8:
+            _VIGNETTES.clear()
+        _VIGNETTES[key] = g
+    return _VIGNETTES[key]
 
 
 class _StaticCache:
@@ -1099,3 +1166,45 @@ def render_recording(scene: Scene, rig: Rig, *, rng: np.random.Generator,
         with ThreadPoolExecutor(max_workers=workers) as ex:
             results = list(ex.map(one, chosen))
     return {v.name: res for v, res in zip(chosen, results)}
+
+
+def container_visibility(scene: Scene, view: View, *, frame: int, scale: float = 0.25,
+                         imager: Literal["rgb", "ir1", "ir2"] = "rgb") -> tuple[np.ndarray, np.ndarray]:
+    """The exact visible container mask and depth of one imager at one frame, by ray casting
+    alone (no shading, no sensor): a cheap check of what a view sees.
+
+    Parameters
+    ----------
+    scene : Scene
+    view : View
+        With extrinsics (:func:`~recon.synthetic.scene.rig_for_scene` for the worn view).
+    frame : int
+    scale : float
+        Fraction of the calibrated resolution.
+    imager : {"rgb", "ir1", "ir2"}
+
+    Returns
+    -------
+    visible : (h, w) bool
+        The first surface along the pixel's ray is the container or its filling (the
+        rendered ``mask_*`` of that imager).
+    z : (h, w) float32
+        Exact depth of the first surface (z in the imager's frame), m; inf where nothing.
+    """
+    cam = view.camera(imager)
+    if scale != 1.0:
+        cam = cam.with_intrinsics(cam.intrinsics.scaled(scale))
+    dirs, dz = _pixel_dirs(cam)
+    origin = cam.center.astype(np.float32)
+    idx = np.arange(cam.width * cam.height)
+    static = _StaticCache.get(scene)
+    hs = static.cast(origin, dirs, idx, meshes=static.mesh_pixels(cam))
+    fr = _Frame(scene, frame, _attached_corners(scene))
+    hm = fr.geometry.cast(origin, dirs, idx)
+    roles = np.array([_ROLES[o.role] for o in scene.attached_objects] + [0], np.int8)
+    role = roles[fr.geometry.global_index[hm.obj]]
+    front = (hm.obj >= 0) & (hm.t < hs.t)
+    visible = front & ((role == _ROLES["container"]) | (role == _ROLES["filling"]))
+    t = np.where(front, hm.t, hs.t)
+    z = (t * dz).astype(np.float32)
+    return visible.reshape(cam.height, cam.width), z.reshape(cam.height, cam.width)

@@ -1,7 +1,9 @@
 """Synthetic CCM-like scenes: a room, a table, a person whose hand holds a container.
 
-World frame as in CCM: the calibration board lies on the table, ``z`` up, the table top at
-``z = 0``; the fixed cameras look along ``-y`` from ``y > 0`` (views c1, c2 high on the sides,
+A scene is built in the table's frame: ``z`` up, the table top at ``z = 0``. A real CCM
+calibration's world (its board) is not that frame: the table is a few cm above the board's
+``z = 0`` and tilted (:func:`random_board_frame`; ``fusion.synth`` renders through
+:func:`rig_in_frame` and writes the ground truth in the board's frame). The fixed cameras look along ``-y`` from ``y > 0`` (views c1, c2 high on the sides,
 c3 low in front, the robot's). The person stands at ``y ~ 0`` facing ``+y``, with the table in
 front of them; the container is held above the table or picked up from it.
 
@@ -34,6 +36,8 @@ __all__ = [
     "worn_view",
     "rig_for_scene",
     "random_rig",
+    "rig_in_frame",
+    "random_board_frame",
     "pose_matrix",
 ]
 
@@ -469,7 +473,7 @@ def random_scene(
     torso_c = np.array([px, py, (torso_top + hip) / 2])
     half_d = u(0.1, 0.13)
     torso = _superellipsoid(torso_c, np.array([half_w, half_d, (torso_top - hip) / 2]), power=0.55)
-    trousers = Surface(_texture_colors(rng, 1)[0], float(u(0.2, 0.5)), smooth=True)
+    trousers = Surface(_texture_colors(rng, 1)[0], float(u(0.1, 0.35)), smooth=True)
     legs = trimesh.util.concatenate([_capsule([px + sx * 0.085, py, hip + 0.05], [px + sx * 0.085, py, -0.7],
                                               0.075) for sx in (-1, 1)])
     head_c = np.array([px, py + 0.01, torso_top + u(0.14, 0.17)])
@@ -482,7 +486,7 @@ def random_scene(
     ]
     grey = u(0.7, 0.85)
     wall = Surface((grey, grey, grey * u(0.95, 1.0)), float(u(0.6, 0.8)))  # plain paint
-    floor = Surface((0.3, 0.28, 0.26), 0.4, texture="grain", texture_scale=0.01,
+    floor = Surface((0.3, 0.28, 0.26), 0.15, texture="grain", texture_scale=0.01,
                     texture_colors=((0.22, 0.2, 0.19),))
     y_back = py - u(0.45, 0.75)
     x_lo, x_hi, y_hi, z_lo, z_hi = -u(0.8, 1.0), u(1.2, 1.4), 2.3, -0.76, u(1.6, 1.9)
@@ -635,3 +639,44 @@ def random_rig(
             extr[imager] = (R, -R @ C)
         views[v.name] = View(name=v.name, intrinsics=v.intrinsics, extrinsics=extr)
     return Rig(views)
+
+
+def rig_in_frame(rig: Rig, to_rig_world: np.ndarray) -> Rig:
+    """The same cameras described in another world frame: ``to_rig_world`` (4, 4) maps that
+    frame's points into the rig's world (``x_cam = R (T p) + t``). Views without extrinsics
+    are kept."""
+    T = np.asarray(to_rig_world, float)
+    views = {}
+    for v in rig:
+        if not v.has_extrinsics:
+            views[v.name] = v
+            continue
+        extr = {}
+        for imager in v.imagers:
+            cam = v.camera(imager)
+            extr[imager] = (cam.R @ T[:3, :3], cam.R @ T[:3, 3] + cam.t)
+        views[v.name] = View(name=v.name, intrinsics=v.intrinsics, extrinsics=extr)
+    return Rig(views)
+
+
+def random_board_frame(rng: np.random.Generator, *, height: tuple[float, float] = (0.04, 0.06),
+                       tilt_deg: tuple[float, float] = (1.0, 2.2), shift: float = 0.02,
+                       yaw_deg: float = 1.0, about: tuple[float, float] = (0.25, 0.25)) -> np.ndarray:
+    """Board-from-table transform (4, 4): where a calibration's world frame (the board's) puts
+    a scene built with its table top at z = 0.
+
+    The real CCM calibrations put the table 3-6 cm above their z = 0 and tilted by ~2-3
+    degrees (the board was not on the table top, or the extrinsics carry that error): here the
+    table top, at the point ``about`` (x, y), lies ``height`` above the board's z = 0, tilted by
+    ``tilt_deg`` about a random horizontal axis, shifted by up to ``shift`` in x and y and
+    turned by up to ``yaw_deg`` about z.
+    """
+    a = float(rng.uniform(0, 2 * np.pi))
+    axis = np.array([np.cos(a), np.sin(a), 0.0])
+    tilt = np.radians(float(rng.uniform(*tilt_deg)))
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    R = np.eye(3) + np.sin(tilt) * Kx + (1 - np.cos(tilt)) * Kx @ Kx
+    R = R @ _rot_z(np.radians(float(rng.uniform(-yaw_deg, yaw_deg))))
+    c = np.array([about[0], about[1], 0.0])
+    off = np.array([*rng.uniform(-shift, shift, 2), float(rng.uniform(*height))])
+    return pose_matrix(R, c + off - R @ c)

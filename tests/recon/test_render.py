@@ -17,7 +17,7 @@ from recon.synthetic.render import RenderedFrame, ViewRenderer, iter_recording, 
 from recon.synthetic.scene import Scene, SceneObject, Surface, pose_matrix, random_scene, rig_for_scene, worn_view
 from recon.synthetic.sensor import SensorConfig, align_depth, depth_noise_std
 
-IR1 = SensorConfig(depth_registration="ir1")
+IR1 = SensorConfig.ideal(depth_registration="ir1")
 
 
 @pytest.fixture(scope="module")
@@ -220,7 +220,7 @@ def test_ir_pair_disparity_is_focal_times_baseline_over_depth(ccm_rig):
     cam1, cam2 = view.camera("ir1"), view.camera("ir2")
     z0 = 1.0
     fr = render_view(plane_scene(cam1, z0), view, frame=0, rng=np.random.default_rng(2),
-                     sensor=SensorConfig(ir_noise=0.0))
+                     sensor=SensorConfig.ideal(ir_noise=0.0))
     a, b = fr.ir1.astype(float), fr.ir2.astype(float)
     baseline = np.linalg.norm(cam2.center - cam1.center)
     expected = cam1.K[0, 0] * baseline / z0
@@ -330,13 +330,13 @@ def test_flying_pixels_sit_between_the_two_sides_of_an_edge():
 
     z = np.full((60, 80), 2.0, np.float32)
     z[:, :40] = 1.0
-    cfg = SensorConfig(flying=1.0, edge_invalid=0.0, dropout=0.0, subpixel=1e-6)
+    cfg = SensorConfig.ideal(flying=1.0, edge_invalid=0.0, dropout=0.0, subpixel=1e-6)
     d = depth_from_range(z, focal=640.0, config=cfg, pool=NoisePool(np.random.default_rng(0), 10_000))
     far_edge = d[:, 40].astype(float) / 1000  # the far side's first column
     assert np.all((far_edge > 1.0) & (far_edge < 2.0))
     assert far_edge.std() > 0.1  # spread between the two sides, not one value
     assert np.all(d[:, :40] == 1000) and np.all(d[:, 41:] == 2000)
-    cfg = SensorConfig(flying=0.0, edge_invalid=1.0, dropout=0.0)
+    cfg = SensorConfig.ideal(flying=0.0, edge_invalid=1.0, dropout=0.0)
     d = depth_from_range(z, focal=640.0, config=cfg, pool=NoisePool(np.random.default_rng(0), 10_000))
     assert np.all(d[:, 40] == 0) and np.all(d[:, 39] > 0) and np.all(d[:, 41] > 0)
 
@@ -366,7 +366,7 @@ def test_lambert_shading_of_a_plain_wall(ccm_rig):
     view = small_view(ccm_rig["c1"], w=80, h=60)
     cam = view.camera("rgb")
     scene = plane_scene(cam, 1.2)
-    sensor = SensorConfig(rgb_noise=0.0)
+    sensor = SensorConfig.ideal(rgb_noise=0.0)
     fr = render_view(scene, view, frame=0, rng=np.random.default_rng(0), sensor=sensor)
     n = -cam.R[2]  # the wall faces the rgb camera
     lam = max(0.0, float(n @ scene.light_direction))
@@ -393,7 +393,7 @@ def test_textured_wall_shows_its_pattern_where_each_ray_meets_it(ccm_rig):
     wall = replace(scene.objects[0], surface=Surface(tuple(base), 0.7, texture="blobs", texture_scale=s,
                                                      texture_colors=(tuple(c0), tuple(c1))))
     scene = replace(scene, objects=(wall, *scene.objects[1:]))
-    fr = render_view(scene, view, frame=0, rng=np.random.default_rng(0), sensor=SensorConfig(rgb_noise=0.0))
+    fr = render_view(scene, view, frame=0, rng=np.random.default_rng(0), sensor=SensorConfig.ideal(rgb_noise=0.0))
     # Where each pixel's ray meets the wall (a plane 0.8 m in front of the camera, facing it).
     origins, dirs = cam.pixel_rays()
     n = -cam.R[2]
@@ -549,7 +549,7 @@ def test_align_depth_of_a_zoom_takes_the_nearest_point(ccm_rig):
     with pytest.raises(ValueError, match="does not match"):
         align_depth(depth[:, :-1], src, dst)
     with pytest.raises(ValueError, match="depth_registration"):
-        SensorConfig(depth_registration="ir2")
+        SensorConfig.ideal(depth_registration="ir2")
 
 
 def test_rgb_registered_depth_is_the_rgb_imagers_geometry(ccm_rig):
@@ -567,7 +567,7 @@ def test_rgb_registered_depth_is_the_rgb_imagers_geometry(ccm_rig):
     R = np.column_stack([x, np.cross([0, 0, 1], x), [0, 0, 1]])
     t = cam.center + z_box * cam.R[2] - [0, 0, box.height / 2]
     scene = plane_scene(cam, z_wall, container_pose=pose_matrix(R, t))
-    fr = ViewRenderer(scene, view, rng=np.random.default_rng(5)).render(0)
+    fr = ViewRenderer(scene, view, rng=np.random.default_rng(5), sensor=SensorConfig.ideal()).render(0)
     assert fr.depth.shape == fr.rgb.shape[:2] == (300, 360) and fr.depth.dtype == np.uint16
     depth = fr.depth.astype(float) / 1000
     valid = depth > 0
@@ -586,7 +586,7 @@ def test_rgb_registered_depth_is_the_rgb_imagers_geometry(ccm_rig):
     # away from the box's outline (where a pixel may take the other side's depth).
     edge = cv2.dilate(wall_true.astype(np.uint8), np.ones((5, 5), np.uint8)) != cv2.erode(
         wall_true.astype(np.uint8), np.ones((5, 5), np.uint8))
-    sensor = SensorConfig()
+    sensor = SensorConfig.ideal()
     sigma = depth_noise_std(z_true, focal=cam.K[0, 0], baseline=sensor.baseline, subpixel=sensor.subpixel)
     ok = valid & ~edge
     err = depth[ok] - z_true[ok]
@@ -629,7 +629,7 @@ def test_rgb_registration_shadow_is_the_rgb_ir1_parallax(ccm_rig):
     slab.apply_translation([1.5, 0, z_near + 0.01])  # covers x >= 0 in ir1's frame
     slab.apply_transform(cam.camera_to_world)
     scene = plane_scene(cam, z_far, objects=(SceneObject("board", slab, Surface((0.5, 0.5, 0.5), 0.6)),))
-    sensor = SensorConfig(flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
+    sensor = SensorConfig.ideal(flying=0.0, edge_invalid=0.0, dropout=0.0, stereo_occlusion=False)
     d = ViewRenderer(scene, view, rng=np.random.default_rng(1), sensor=sensor).render(0).depth
     z_true = exact_depth(rgb, [scene.objects[0].mesh, slab])
     board = z_true < 1.0
@@ -654,13 +654,13 @@ def test_rgb_registration_shadow_is_the_rgb_ir1_parallax(ccm_rig):
     assert np.all(d[board] > 0)
 
 
-@pytest.mark.parametrize("dropout", [0.0, SensorConfig.dropout])
+@pytest.mark.parametrize("dropout", [0.0, SensorConfig.ideal().dropout])
 def test_rgb_registered_wall_keeps_the_stereo_noise_and_has_no_pinholes(ccm_rig, dropout):
     view = centre_crops(ccm_rig["c1"], {"rgb": (320, 160), "ir1": (400, 200), "ir2": (400, 200)})
     cam, rgb = view.camera("ir1"), view.camera("rgb")
     z0 = 1.0
     scene = plane_scene(cam, z0)
-    sensor = SensorConfig(dropout=dropout)
+    sensor = SensorConfig.ideal(dropout=dropout)
     r = ViewRenderer(scene, view, rng=np.random.default_rng(0), sensor=sensor)
     z_true = 1000 * exact_depth(rgb, [scene.objects[0].mesh])
     frames = [r.render(0).depth.astype(float) for _ in range(3)]
@@ -675,3 +675,68 @@ def test_rgb_registered_wall_keeps_the_stereo_noise_and_has_no_pinholes(ccm_rig,
     expected = np.sqrt(sigma**2 + 2 / 12)  # 1 mm quantisation in ir1, again in rgb
     assert err.std() == pytest.approx(expected, rel=0.1), (err.std(), expected)
     assert abs(err.mean()) < 0.1  # no pull towards the camera (a minimum over footprints has it)
+
+
+def test_realistic_sensor_errors_are_the_drawn_ones(ccm_rig):
+    """The default (realistic) sensor: depth off by the recorded scale, a smooth correlated
+    error of the configured size, ramps of mixed pixels and no flying pixels at a box's
+    outline, the depth shifted against rgb by the recorded registration offset."""
+    base = ccm_rig["c1"]
+    view = centre_crops(base, {"rgb": (480, 300), "ir1": (440, 280), "ir2": (440, 280)})
+    cam, rgb = view.camera("ir1"), view.camera("rgb")
+    z_wall, z_box = 1.0, 0.6
+    box = ccm_container(8)
+    x = cam.R[0] * [1, 1, 0]
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross([0, 0, 1], x), [0, 0, 1]])
+    t = cam.center + z_box * cam.R[2] - [0, 0, box.height / 2]
+    scene = plane_scene(cam, z_wall, container_pose=pose_matrix(R, t))
+    sensor = SensorConfig(depth_scale_error=0.05, registration_offset=(3.0, 3.0))  # scale clipped to +-2 %
+    fr = ViewRenderer(scene, view, rng=np.random.default_rng(14), sensor=sensor).render(0)
+    state = fr.sensor_state
+    scale = state["depth_scale"]
+    du, dv = state["depth_to_rgb_offset_px"]
+    assert 0.003 < abs(scale - 1) <= 0.02 + 1e-9 and np.hypot(du, dv) == pytest.approx(3.0 * cam.K[0, 0] / 640)
+    depth = np.where(fr.depth > 0, fr.depth / 1000, np.nan)
+    z_true = exact_depth(rgb, [scene.objects[0].mesh, scene.container_mesh(0)])
+    # The registration offset: the near region of the depth is that of the same render without
+    # the offset (the same draws otherwise), moved by (du, dv).
+    same = ViewRenderer(scene, view, rng=np.random.default_rng(14),
+                        sensor=replace(sensor, registration_offset=(0.0, 0.0))).render(0)
+    near = (fr.depth > 0) & (fr.depth < 800)
+    near0 = (same.depth > 0) & (same.depth < 800)
+    best = max(((iou(np.roll(near0, (dy, dx), axis=(0, 1)), near), dx, dy)
+                for dx in range(-5, 6) for dy in range(-5, 6)))
+    assert abs(best[1] - du) <= 1 and abs(best[2] - dv) <= 1, (best, du, dv)
+    # Away from the outline, the error is the scale plus a smooth field (9 x 9 means keep it).
+    wall = cv2.erode((z_true > 0.8).astype(np.uint8), np.ones((25, 25), np.uint8)).astype(bool)
+    wall &= np.isfinite(depth)
+    true_shifted = np.roll(z_true, (round(dv), round(du)), axis=(0, 1))
+    ratio = depth[wall] / true_shifted[wall]
+    assert np.median(ratio) == pytest.approx(scale, abs=0.004)
+    err = np.where(wall, depth - scale * true_shifted, 0).astype(np.float32)
+    smooth = cv2.blur(err, (9, 9)) / np.maximum(cv2.blur(wall.astype(np.float32), (9, 9)), 1e-6)
+    inner = cv2.erode(wall.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    lf = z_wall**2 * sensor.depth_lowfreq / (cam.K[0, 0] * sensor.baseline)
+    assert 0.4 * lf < smooth[inner].std() < 1.6 * lf
+    # The box's outline: a ramp of intermediate depths, and no flying pixels.
+    z = np.nan_to_num(depth, nan=0.0)
+    lo = cv2.erode(np.where(z > 0, z, 9).astype(np.float32), np.ones((5, 5), np.uint8))
+    hi = cv2.dilate(z.astype(np.float32), np.ones((5, 5), np.uint8))
+    span = (z > 0) & (hi - lo > 0.1)
+    mixed = span & (z - lo > 0.03) & (hi - z > 0.03)
+    assert span.sum() > 300 and mixed.sum() > 0.3 * span.sum()
+    pad = np.pad(np.where(z > 0, z, np.nan), 1, constant_values=np.nan)
+    with np.errstate(invalid="ignore"):
+        fly = (z > 0) & np.all([np.isfinite(q) & (np.abs(q - z) > 0.05) for q in
+                                (pad[:-2, 1:-1], pad[2:, 1:-1], pad[1:-1, :-2], pad[1:-1, 2:])], axis=0)
+    assert fly.sum() == 0
+
+
+def test_ideal_sensor_is_the_clean_one():
+    ideal = SensorConfig.ideal()
+    assert ideal.depth_lowfreq == ideal.depth_scale_error == ideal.edge_ramp == 0
+    assert ideal.registration_offset == (0.0, 0.0) and ideal.subpixel == 0.06 and ideal.dot_pattern == "random"
+    assert SensorConfig.ideal(subpixel=0.1).subpixel == 0.1
+    with pytest.raises(ValueError, match="registration_offset"):
+        SensorConfig(registration_offset=(2.0, 1.0))
