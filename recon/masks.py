@@ -1,0 +1,812 @@
+"""Container masks in every view, behind one interface: ``given``, ``depth`` and ``maskrcnn``.
+
+Each segmenter returns, per view, a :class:`MaskResult`: a boolean mask on the view's rgb grid,
+or no mask with the reason. :func:`visual_hull` carves the masks of the posed views into a voxel
+hull, flags the masks that disagree with it and offers its re-projection as a cleaned mask;
+:func:`container_points` keeps the fused points that fall inside the masks.
+
+The ``depth`` segmenter (the default, no learned weights) works on the registered depth:
+
+1. every posed view is cut into smooth-depth regions: a pixel is a boundary when it has no depth,
+   sits on a depth jump (:func:`recon.clouds.depth_edges` with a tighter threshold than the
+   cloud's), lies on or below the table plane (found from the data), or looks like skin
+   (hue 0-40 deg, saturation 0.2-0.75: the hand that holds the container, whose depth is
+   continuous with the container's where the fingers touch it);
+2. a region is a candidate when its 3D extent is object-sized (2-45 cm: walls, the torso and
+   the floor are larger), it stands above the table, within reach of the calibration board,
+   and it is not mostly skin;
+3. across views the candidate supported by the most other views (3D centroids within 12 cm)
+   wins; in each view the candidates near the winner are merged, holes filled, and the
+   depth-edge pixels on the near side of the jump given back.
+
+Transparent containers: depth passes through glass, so step 1 finds only the rims and the
+surfaces behind; where no view finds an object-sized region the result says so
+(``status="failed"``) rather than guessing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from calib.camera import Camera
+
+from .clouds import ContainerPoints, Plane, ViewCloud, ViewFrame, camera_rays, depth_edges
+
+__all__ = [
+    "MaskResult",
+    "DepthSegmenterConfig",
+    "MaskMethod",
+    "METHODS",
+    "COCO_CONTAINER_CLASSES",
+    "MaskRCNNWeightsError",
+    "segment_container",
+    "segment_depth",
+    "segment_given",
+    "segment_maskrcnn",
+    "skin_mask",
+    "HullResult",
+    "visual_hull",
+    "container_points",
+    "mask_iou",
+]
+
+MaskMethod = Literal["given", "depth", "maskrcnn"]
+METHODS: tuple[str, ...] = ("given", "depth", "maskrcnn")
+
+COCO_CONTAINER_CLASSES: dict[int, str] = {44: "bottle", 46: "wine glass", 47: "cup", 84: "book", 86: "vase"}
+"""COCO category ids (torchvision's 91-index numbering) of the classes that stand for CCM
+containers, as LoDE and the seed used them: cups, glasses, bottles, vases, and books for boxes."""
+
+
+@dataclass(frozen=True)
+class MaskResult:
+    """The container mask of one view (rgb imager), or why there is none.
+
+    Attributes
+    ----------
+    view : str
+    imager : str
+    mask : (h, w) bool or None
+    status : {"ok", "failed"}
+    reason : str
+        Empty when ``ok``, else what went wrong; may also note a fallback.
+    score : float
+        Segmenter-specific confidence (NaN when not applicable).
+    """
+
+    view: str
+    imager: str
+    mask: np.ndarray | None
+    status: Literal["ok", "failed"]
+    reason: str = ""
+    score: float = float("nan")
+
+    @property
+    def area(self) -> int:
+        return 0 if self.mask is None else int(self.mask.sum())
+
+    def to_dict(self) -> dict:
+        return {"status": self.status, "reason": self.reason, "area_px": self.area,
+                "score": None if not np.isfinite(self.score) else float(self.score)}
+
+
+def _failed(view: str, reason: str, imager: str = "rgb") -> MaskResult:
+    return MaskResult(view=view, imager=imager, mask=None, status="failed", reason=reason)
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks (1.0 when both are empty)."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    union = np.logical_or(a, b).sum()
+    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+
+
+# ---------------------------------------------------------------------------------------------
+# given
+
+
+def segment_given(frames: Mapping[str, ViewFrame], given: Mapping[str, np.ndarray | None]) -> dict[str, MaskResult]:
+    """Masks supplied from elsewhere (by hand or another tool), checked against each view.
+
+    Parameters
+    ----------
+    frames : mapping view -> ViewFrame
+    given : mapping view -> (h, w) array or None
+        Non-zero is the container; ``None`` (or a missing key) when no mask was supplied.
+    """
+    out = {}
+    for name, fr in frames.items():
+        m = given.get(name)
+        if m is None:
+            out[name] = _failed(name, "no given mask for this view")
+            continue
+        m = np.asarray(m)
+        if m.ndim == 3:
+            m = m[..., 0]
+        if m.shape != fr.shape:
+            out[name] = _failed(name, f"given mask is {m.shape[1]}x{m.shape[0]}, the rgb frame "
+                                      f"{fr.shape[1]}x{fr.shape[0]}")
+            continue
+        mb = m > (m.max() / 2 if m.dtype != bool and m.max() > 1 else 0)
+        if not mb.any():
+            out[name] = MaskResult(name, "rgb", mb, "failed", "given mask is empty")
+            continue
+        out[name] = MaskResult(name, "rgb", mb, "ok")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# depth
+
+
+@dataclass(frozen=True)
+class DepthSegmenterConfig:
+    """Options of the ``depth`` segmenter (see the module docstring for the method).
+
+    Parameters
+    ----------
+    edge_jump, edge_floor : float
+        A depth jump between 4-neighbours above ``edge_jump z^2 + edge_floor`` (m) separates
+        regions. 0.008 z^2 is ~4 sigma of the difference of two D435-like depth samples.
+    edge_step : int
+        Compare pixels up to this far apart (at 1280 pixels wide; scaled with the width): real
+        depth ramps over a few pixels at object outlines (the real id12 box joins the wall
+        through such a ramp at ``edge_step=1``).
+    crease_deg, crease_step : float, int
+        Surface normals (from ``crease_step``-pixel differences) turning by more than
+        ``crease_deg`` between pixels ``2 crease_step`` apart also separate regions: the side
+        face of a box held against the chest is continuous in depth with the chest (the real
+        id12 box is), but meets the front face at a crease. Off by default (180): on the
+        synthetic sets it split the torso into container-sized pieces (median IoU 0.88 ->
+        0.53 on seed 71001), and the real id12 box is found without it.
+    hull_clean, hull_voxel, hull_half_size, hull_tolerance : bool, float, float, int
+        With three masks, intersect each with the re-projection of their visual hull (voxels of
+        ``hull_voxel`` m in a cube of ``2 hull_half_size`` m around the object, masks dilated
+        by ``hull_tolerance`` px for calibration error). Off by default: on the synthetic set
+        of seed 71002 (realistic calibration errors) it lowered the median opaque IoU from
+        0.69 to 0.52 (seed 71001: 0.88 either way).
+    wall_planes, wall_threshold, wall_min_span : int, float, float
+        The static background: up to ``wall_planes`` planes (RANSAC, any orientation) whose
+        inliers (within ``wall_threshold`` m) span at least ``wall_min_span`` m both ways are
+        walls, floor or furniture, and their pixels are boundaries, like the table's.
+    table_clearance : float
+        Points lower than this above the table plane (m) are the table (or below it).
+    min_extent, max_extent : float
+        Object-sized: the largest 3D extent (5th-95th percentile) of a region, m.
+    max_height : float
+        Highest centroid above the table, m.
+    reach : float
+        Largest horizontal distance of a candidate from the calibration board (the world
+        origin, on the table), m.
+    max_skin : float
+        Largest share of skin-coloured pixels in a candidate region.
+    min_area : float
+        Smallest region, as a share of the image.
+    link : float
+        Candidates of different views whose centroids are closer than this (m) are the same object.
+    merge_factor : float
+        In each view, the candidates within ``merge_factor * link`` of the agreed object are
+        merged into its mask.
+    use_skin : bool
+        Cut regions at skin-coloured pixels (the hand).
+    """
+
+    edge_jump: float = 0.008
+    edge_floor: float = 0.008
+    edge_step: int = 2
+    crease_deg: float = 180.0
+    crease_step: int = 3
+    hull_clean: bool = False
+    hull_voxel: float = 0.005
+    hull_half_size: float = 0.25
+    hull_tolerance: int = 2
+    wall_planes: int = 6
+    wall_threshold: float = 0.04
+    wall_min_span: float = 0.6
+    table_clearance: float = 0.012
+    min_extent: float = 0.02
+    max_extent: float = 0.45
+    max_height: float = 0.9
+    reach: float = 1.3
+    max_skin: float = 0.5
+    min_area: float = 2e-4
+    link: float = 0.12
+    merge_factor: float = 1.5
+    use_skin: bool = True
+
+
+def skin_mask(rgb: np.ndarray) -> np.ndarray:
+    """(h, w) bool: skin-coloured pixels (hue 8-36 deg, saturation 0.2-0.7, not too dark; pure
+    reds such as the CCM red cup, hue < 8 deg, are not skin)."""
+    import cv2
+
+    hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    return (h >= 4) & (h <= 18) & (s >= 51) & (s <= 180) & (v >= 50)
+
+
+@dataclass
+class _Region:
+    view: str
+    label: int
+    centroid: np.ndarray
+    extent: float
+    area: int
+    score: float
+
+
+def _creases(pw: np.ndarray, k: int, deg: float) -> np.ndarray:
+    """(h, w) bool: pixels between which the surface normal turns by more than ``deg``."""
+    du = np.full_like(pw, np.nan)
+    dv = np.full_like(pw, np.nan)
+    du[:, k:-k] = pw[:, 2 * k:] - pw[:, : -2 * k]
+    dv[k:-k] = pw[2 * k:] - pw[: -2 * k]
+    n = np.cross(du, dv)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=2, keepdims=True)
+    c = np.cos(np.radians(deg))
+    out = np.zeros(pw.shape[:2], bool)
+    with np.errstate(invalid="ignore"):
+        a = np.einsum("ijk,ijk->ij", n[:, 2 * k:], n[:, : -2 * k]) < c
+        out[:, k:-k] |= a
+        b = np.einsum("ijk,ijk->ij", n[2 * k:], n[: -2 * k]) < c
+        out[k:-k] |= b
+    return out
+
+
+def _background_planes(frames: Mapping[str, ViewFrame], cfg: DepthSegmenterConfig) -> list[Plane]:
+    """Large planes of the static scene (walls, floor, table sides) from a sample of the views."""
+    from .clouds import CloudConfig, fit_planes, view_cloud
+
+    pts = []
+    for fr in frames.values():
+        c = view_cloud(fr, config=CloudConfig(stride=4, edge_margin=0))
+        pts.append(c.points)
+    P = np.concatenate(pts)
+    planes = fit_planes(P, max_tilt_deg=90.0, threshold=cfg.wall_threshold, max_planes=cfg.wall_planes,
+                        min_inliers=200, iterations=400)
+    big = []
+    for pl in planes:
+        inl = P[np.abs(pl.height(P)) < cfg.wall_threshold]
+        a = np.cross(pl.normal, [1.0, 0, 0] if abs(pl.normal[0]) < 0.9 else [0, 1.0, 0])
+        a /= np.linalg.norm(a)
+        b = np.cross(pl.normal, a)
+        span = [np.subtract(*np.percentile(inl @ ax, [95, 5])) for ax in (a, b)]
+        if min(span) >= cfg.wall_min_span:
+            big.append(pl)
+    return big
+
+
+def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list[Plane] = ()):
+    import cv2
+
+    cam = fr.camera
+    depth = np.asarray(fr.depth, dtype=np.float32)
+    h, w = depth.shape
+    xy = camera_rays(cam.intrinsics, 1)
+    pc = np.empty((h, w, 3), dtype=np.float32)
+    pc[..., 0] = xy[..., 0] * depth
+    pc[..., 1] = xy[..., 1] * depth
+    pc[..., 2] = depth
+    Rw = cam.R.T.astype(np.float32)
+    pw = pc @ Rw.T + cam.center.astype(np.float32)
+    height = pw @ plane.normal.astype(np.float32) - np.float32(plane.offset)
+    valid = np.isfinite(depth)
+    # The ramps span a given number of sensor pixels: scale the step with the resolution.
+    step = max(1, int(round(cfg.edge_step * w / 1280)))
+    edges = depth_edges(depth, jump=cfg.edge_jump, floor=cfg.edge_floor, step=step)
+    with np.errstate(invalid="ignore"):
+        low = height < cfg.table_clearance
+    skin = skin_mask(fr.rgb) if cfg.use_skin else np.zeros((h, w), bool)
+    for wl in walls:
+        with np.errstate(invalid="ignore"):
+            low |= np.abs(pw @ wl.normal.astype(np.float32) - np.float32(wl.offset)) < cfg.wall_threshold
+    free = valid & ~edges & ~low & ~skin
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(free.astype(np.uint8), connectivity=4)
+    min_area = max(20, int(cfg.min_area * h * w))
+    regions: list[_Region] = []
+    too_big = np.zeros(n, bool)
+
+    def consider(i: int, lab: np.ndarray, stats: np.ndarray) -> None:
+        area = int(stats[i, cv2.CC_STAT_AREA])
+        if area < min_area:
+            return
+        x0, y0, bw, bh = stats[i, :4]
+        sub = lab[y0 : y0 + bh, x0 : x0 + bw] == i
+        p = pw[y0 : y0 + bh, x0 : x0 + bw][sub]
+        if len(p) > 4000:
+            p = p[:: len(p) // 4000 + 1]
+        lo, hi = np.percentile(p, [5, 95], axis=0)
+        extent = float(np.max(hi - lo))
+        c = np.median(p, axis=0)
+        hc = float(plane.height(c[None])[0])
+        if extent > cfg.max_extent:
+            if i < len(too_big):
+                too_big[i] = True
+            return
+        if extent < cfg.min_extent:
+            return
+        if not (0.0 < hc <= cfg.max_height) or np.hypot(c[0], c[1]) > cfg.reach:
+            return
+        # Skin share of the region with its boundary ring (skin pixels are cut out of it).
+        ring = cv2.dilate(sub.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        sk = skin[y0 : y0 + bh, x0 : x0 + bw][ring].mean() if cfg.use_skin else 0.0
+        if sk > cfg.max_skin:
+            return
+        # A region cut by the image border is rarely the held container (the handover happens
+        # in the middle of the fixed views), more often the robot or furniture close by.
+        border = x0 <= 1 or y0 <= 1 or x0 + bw >= w - 1 or y0 + bh >= h - 1
+        # The held container touches the hand: skin on its outline makes it likelier.
+        score = area * (0.2 if border else 1.0) * (2.0 if sk >= 0.02 else 1.0)
+        regions.append(_Region(fr.view, i, c, extent, area, float(score)))
+
+    for i in range(1, n):
+        consider(i, lab, stats)
+    if cfg.crease_deg < 180 and too_big.any():
+        # Regions too large to be the container may be the container joined to the chest or a
+        # wall by a face seen edge-on: split those (only those) at creases and look again.
+        big = np.isin(lab, np.flatnonzero(too_big))
+        cr = _creases(pw, cfg.crease_step, cfg.crease_deg)
+        n2, lab2, stats2, _ = cv2.connectedComponentsWithStats((big & ~cr).astype(np.uint8), connectivity=4)
+        lab = np.where(lab2 > 0, lab2 + n, np.where(big, 0, lab)).astype(lab.dtype)
+        stats_all = np.concatenate([stats, stats2])
+        stats_all[n] = 0
+        for j in range(1, n2):
+            consider(n + j, lab, stats_all)
+        edges = edges | (big & cr)
+    grow_ok = valid & ~low & ~skin
+    return regions, lab, edges, depth, pw, grow_ok
+
+
+def _finish_mask(lab: np.ndarray, labels: list[int], edges: np.ndarray, depth: np.ndarray,
+                 pw: np.ndarray, grow_ok: np.ndarray, *, grow: float = 0.012, steps: int = 3) -> np.ndarray:
+    import cv2
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    m = np.isin(lab, labels)
+    # Grow into neighbouring pixels whose 3D point touches the object's points: surfaces seen
+    # at a grazing angle and the mixed pixels along the outline are cut off by the depth-edge
+    # test, although they belong to the object.
+    ys, xs = np.nonzero(m)
+    ref = pw[ys, xs]
+    if len(ref) > 20000:
+        ref = ref[:: len(ref) // 20000 + 1]
+    tree = cKDTree(ref)
+    kernel = np.ones((3, 3), np.uint8)
+    for _ in range(steps):
+        ring = cv2.dilate(m.astype(np.uint8), kernel, iterations=2).astype(bool) & ~m & grow_ok
+        ry, rx = np.nonzero(ring)
+        if len(ry) == 0:
+            break
+        d, _ = tree.query(pw[ry, rx], distance_upper_bound=grow)
+        ok = np.isfinite(d)
+        if not ok.any():
+            break
+        m[ry[ok], rx[ok]] = True
+        tree = cKDTree(np.concatenate([tree.data, pw[ry[ok], rx[ok]]]))
+    # Pixels without depth on the outline (mixed pixels the sensor dropped) go with the object.
+    ring = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) & ~m
+    m |= ring & ~np.isfinite(depth)
+    m = ndimage.binary_fill_holes(m)
+    return m
+
+
+def segment_depth(
+    frames: Mapping[str, ViewFrame],
+    plane: Plane,
+    *,
+    config: DepthSegmenterConfig = DepthSegmenterConfig(),
+) -> dict[str, MaskResult]:
+    """The held container from registered depth, the table plane and skin colour.
+
+    Parameters
+    ----------
+    frames : mapping view -> ViewFrame
+        Views without extrinsics or without depth get a failed result with the reason.
+    plane : Plane
+        The table plane (:func:`recon.clouds.fit_table_plane`).
+    config : DepthSegmenterConfig
+
+    Returns
+    -------
+    dict view -> MaskResult
+    """
+    out: dict[str, MaskResult] = {}
+    per_view: dict[str, tuple] = {}
+    for name, fr in frames.items():
+        if fr.camera is None:
+            out[name] = _failed(name, "view has no extrinsics (register it first)")
+            continue
+        if fr.depth is None:
+            out[name] = _failed(name, "view has no depth")
+            continue
+        if not np.isfinite(fr.depth).any():
+            out[name] = _failed(name, "depth is all invalid")
+            continue
+        per_view[name] = None
+    posed = {n: frames[n] for n in per_view}
+    walls = _background_planes(posed, config) if posed and config.wall_planes > 0 else []
+    for name in posed:
+        per_view[name] = _regions(frames[name], plane, config, walls)
+    cands = [r for regs, *_ in per_view.values() for r in regs]
+    if not cands:
+        for name in per_view:
+            out[name] = _failed(name, "no object-sized region above the table in any view "
+                                      "(a transparent container lets the depth through)")
+        return out
+    C = np.array([r.centroid for r in cands])
+    views = np.array([r.view for r in cands])
+    dist = np.linalg.norm(C[:, None] - C[None], axis=2)
+    best, best_key = 0, (-1, -1.0)
+    for i, r in enumerate(cands):
+        near = dist[i] < config.link
+        support = len(set(views[near]) - {r.view})
+        key = (support, float(sum(cands[j].score for j in np.flatnonzero(near))))
+        if key > best_key:
+            best, best_key = i, key
+    sel = dist[best] < config.link
+    center = np.mean(C[sel], axis=0)
+    for name, (regs, lab, edges, depth, pw, grow_ok) in per_view.items():
+        mine = [r for r in regs if np.linalg.norm(r.centroid - center) < config.link * config.merge_factor]
+        if not mine:
+            out[name] = _failed(name, "no region near the object the other views agree on "
+                                      f"(at {np.round(center, 3).tolist()} m)")
+            continue
+        m = _finish_mask(lab, [r.label for r in mine], edges, depth, pw, grow_ok)
+        out[name] = MaskResult(name, "rgb", m, "ok", score=float(best_key[0]))
+    ok = {n: r.mask for n, r in out.items() if r.status == "ok"}
+    if config.hull_clean and len(ok) >= 3:
+        # What one view took along (the forearm, a piece of the chest) the others rule out:
+        # keep of each mask only what the visual hull of all masks re-projects onto, with a
+        # few pixels of slack for calibration error.
+        import cv2
+
+        cams = {n: frames[n].camera for n in ok}
+        half = config.hull_half_size
+        try:
+            hull = visual_hull(ok, cams, voxel=config.hull_voxel, bounds=(center - half, center + half),
+                               tolerance=config.hull_tolerance)
+        except ValueError:
+            hull = None
+        if hull is not None and len(hull.centers):
+            k = 2 * config.hull_tolerance + 1
+            for n in ok:
+                keep = cv2.dilate(hull.cleaned[n].astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+                cleaned = ok[n] & keep
+                if cleaned.sum() >= 0.3 * ok[n].sum():
+                    out[n] = MaskResult(n, "rgb", cleaned, "ok", reason="cleaned by the visual hull of "
+                                        f"{len(ok)} views (kept {cleaned.sum() / max(1, ok[n].sum()):.0%})",
+                                        score=out[n].score)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# maskrcnn
+
+
+class MaskRCNNWeightsError(FileNotFoundError):
+    """No Mask R-CNN weights: nothing can be downloaded here, so they must be on disk."""
+
+
+def _maskrcnn_model(weights: str | Path | None | Literal["random"]):
+    import torch
+    import torchvision
+
+    model = torchvision.models.detection.maskrcnn_resnet50_fpn(weights=None, weights_backbone=None,
+                                                               num_classes=91)
+    if weights == "random":
+        return model.eval()
+    if weights is None:
+        try:
+            from torchvision.models.detection import MaskRCNN_ResNet50_FPN_Weights
+
+            fname = Path(MaskRCNN_ResNet50_FPN_Weights.COCO_V1.url).name
+        except Exception:  # pragma: no cover - depends on the torchvision version
+            fname = "maskrcnn_resnet50_fpn_coco-bf2d0c1e.pth"
+        path = Path(torch.hub.get_dir()) / "checkpoints" / fname
+        if not path.is_file():
+            raise MaskRCNNWeightsError(
+                f"Mask R-CNN COCO weights not found at {path} (torchvision's cache) and no weights "
+                "file given; nothing can be downloaded here: copy the file there or name it "
+                "(--maskrcnn-weights FILE)"
+            )
+    else:
+        path = Path(weights)
+        if not path.is_file():
+            raise MaskRCNNWeightsError(f"Mask R-CNN weights file not found: {path}")
+    # weights_only: a weights file must not be able to run code when loaded.
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    model.load_state_dict(state)
+    return model.eval()
+
+
+def segment_maskrcnn(
+    frames: Mapping[str, ViewFrame],
+    *,
+    weights: str | Path | None | Literal["random"] = None,
+    min_score: float = 0.5,
+    classes: Mapping[int, str] = COCO_CONTAINER_CLASSES,
+) -> dict[str, MaskResult]:
+    """torchvision's Mask R-CNN (COCO), the best detection of a container class per view.
+
+    Parameters
+    ----------
+    weights : path, None or "random"
+        A state-dict file; ``None``: torchvision's cache; ``"random"``: random initialisation
+        (only to exercise the code path).
+    min_score : float
+    classes : mapping COCO id -> name
+
+    Raises
+    ------
+    MaskRCNNWeightsError
+        When no weights file can be found.
+    """
+    import torch
+
+    model = _maskrcnn_model(weights)
+    out = {}
+    for name, fr in frames.items():
+        img = torch.from_numpy(np.ascontiguousarray(fr.rgb)).permute(2, 0, 1).float() / 255.0
+        with torch.no_grad():
+            det = model([img])[0]
+        labels = det["labels"].numpy()
+        scores = det["scores"].numpy()
+        ok = np.isin(labels, list(classes)) & (scores >= min_score)
+        if not ok.any():
+            out[name] = _failed(name, f"no {'/'.join(classes.values())} detection with score >= {min_score}")
+            continue
+        i = int(np.flatnonzero(ok)[np.argmax(scores[ok])])
+        m = det["masks"][i, 0].numpy() > 0.5
+        out[name] = MaskResult(name, "rgb", m, "ok", reason=f"class {classes[int(labels[i])]}",
+                               score=float(scores[i]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# one interface
+
+
+def segment_container(
+    frames: Mapping[str, ViewFrame],
+    *,
+    method: MaskMethod = "depth",
+    plane: Plane | None = None,
+    given: Mapping[str, np.ndarray | None] | None = None,
+    depth_config: DepthSegmenterConfig = DepthSegmenterConfig(),
+    maskrcnn_weights: str | Path | None = None,
+) -> dict[str, MaskResult]:
+    """Container masks of every view by the named method.
+
+    Parameters
+    ----------
+    frames : mapping view -> ViewFrame
+    method : {"given", "depth", "maskrcnn"}
+    plane : Plane or None
+        The table plane (needed by ``depth``; without it every view fails with the reason).
+    given : mapping view -> array, for ``given``.
+    depth_config : DepthSegmenterConfig
+    maskrcnn_weights : path or None
+
+    Returns
+    -------
+    dict view -> MaskResult
+        One entry per view of ``frames``.
+    """
+    if method == "given":
+        return segment_given(frames, given or {})
+    if method == "depth":
+        if plane is None:
+            return {n: _failed(n, "no table plane: the depth segmenter needs one") for n in frames}
+        return segment_depth(frames, plane, config=depth_config)
+    if method == "maskrcnn":
+        return segment_maskrcnn(frames, weights=maskrcnn_weights)
+    raise ValueError(f"unknown mask method {method!r} (choose from {METHODS})")
+
+
+# ---------------------------------------------------------------------------------------------
+# visual hull and container points
+
+
+@dataclass(frozen=True)
+class HullResult:
+    """A voxel visual hull of the posed views' masks and each mask's agreement with it.
+
+    Attributes
+    ----------
+    centers : (n, 3) float
+        Occupied voxel centres, world, m.
+    voxel : float
+    agreement : dict view -> float
+        IoU of each view's mask with the hull's re-projection.
+    inconsistent : tuple[str, ...]
+        Views whose mask disagrees (agreement below the threshold).
+    cleaned : dict view -> (h, w) bool
+        The hull's re-projection into each view: a cleaned mask.
+    """
+
+    centers: np.ndarray
+    voxel: float
+    agreement: dict[str, float] = field(default_factory=dict)
+    inconsistent: tuple[str, ...] = ()
+    cleaned: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def _project_voxels(cam: Camera, centers: np.ndarray, voxel: float, shape: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    uv, z = cam.project(centers)
+    h, w = shape
+    m = np.zeros((h, w), np.uint8)
+    ok = (z > 0) & np.isfinite(uv).all(axis=1)
+    if not ok.any():
+        return m.astype(bool)
+    r = np.maximum(1, np.ceil(0.6 * voxel * cam.K[0, 0] / z[ok])).astype(int)
+    ui = np.rint(uv[ok, 0]).astype(int)
+    vi = np.rint(uv[ok, 1]).astype(int)
+    inside = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+    m[vi[inside], ui[inside]] = 1
+    k = int(np.median(r)) * 2 + 1
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8))
+    return m.astype(bool)
+
+
+def visual_hull(
+    masks: Mapping[str, np.ndarray],
+    cameras: Mapping[str, Camera],
+    *,
+    voxel: float = 0.005,
+    bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    min_agreement: float = 0.6,
+    tolerance: int = 0,
+) -> HullResult:
+    """Carve the masks of posed views into a voxel hull and check each mask against it.
+
+    A voxel stays when every view that sees it projects it inside its mask (views that do not
+    see it do not vote). A mask whose IoU with the hull's re-projection is below
+    ``min_agreement`` is flagged: it contains something the other views rule out, or misses
+    what they agree on.
+
+    Parameters
+    ----------
+    masks : mapping view -> (h, w) bool
+    cameras : mapping view -> Camera (rgb imager)
+    voxel : float
+        Hull resolution, m.
+    bounds : ((3,), (3,)) or None
+        World box to carve; default: the intersection of the masks' viewing cones, sampled
+        coarsely first.
+    min_agreement : float
+    tolerance : int
+        Dilate masks by this many pixels before carving (absorbs calibration error).
+    """
+    import cv2
+
+    names = [n for n in masks if n in cameras]
+    if len(names) < 2:
+        raise ValueError("a visual hull needs masks of at least two posed views")
+    mk = {}
+    for n in names:
+        m = np.asarray(masks[n], bool)
+        if tolerance > 0:
+            m = cv2.dilate(m.astype(np.uint8), np.ones((2 * tolerance + 1,) * 2, np.uint8)).astype(bool)
+        mk[n] = m
+
+    def carve(centers: np.ndarray) -> np.ndarray:
+        keep = np.ones(len(centers), bool)
+        for n in names:
+            cam = cameras[n]
+            uv, z = cam.project(centers)
+            h, w = mk[n].shape
+            with np.errstate(invalid="ignore"):
+                ui = np.rint(uv[:, 0])
+                vi = np.rint(uv[:, 1])
+                seen = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+            inside = np.zeros(len(centers), bool)
+            inside[seen] = mk[n][vi[seen].astype(int), ui[seen].astype(int)]
+            keep &= inside | ~seen
+        return keep
+
+    if bounds is None:
+        lo, hi = np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.5])
+        coarse = 0.04
+        g = np.stack(np.meshgrid(*[np.arange(lo[i], hi[i], coarse) for i in range(3)], indexing="ij"), -1).reshape(-1, 3)
+        # The coarse pass must not lose thin objects: carve with masks dilated by the coarse
+        # voxel's footprint instead, i.e. keep a voxel when any of its corners survives.
+        keep = np.zeros(len(g), bool)
+        for off in np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).T.reshape(-1, 3):
+            keep |= carve(g + off * coarse)
+        keep &= np.array([True])
+        seen_by_all = np.ones(len(g), bool)
+        for n in names:
+            uv, z = cameras[n].project(g)
+            seen_by_all &= (z > 0) & cameras[n].in_image(uv)
+        keep &= seen_by_all
+        if not keep.any():
+            return HullResult(np.zeros((0, 3)), voxel, {n: 0.0 for n in names}, tuple(names), {})
+        lo = g[keep].min(axis=0) - coarse
+        hi = g[keep].max(axis=0) + coarse
+    else:
+        lo, hi = (np.asarray(b, float) for b in bounds)
+    axes = [np.arange(lo[i], hi[i] + voxel / 2, voxel) for i in range(3)]
+    if np.prod([len(a) for a in axes]) > 3e7:
+        raise ValueError(f"hull box {lo}..{hi} too large for voxel {voxel} m")
+    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    centers = g[carve(g)]
+    agreement, cleaned = {}, {}
+    for n in names:
+        proj = _project_voxels(cameras[n], centers, voxel, mk[n].shape)
+        cleaned[n] = proj
+        agreement[n] = mask_iou(proj, np.asarray(masks[n], bool))
+    bad = tuple(n for n in names if agreement[n] < min_agreement)
+    return HullResult(centers, voxel, agreement, bad, cleaned)
+
+
+def container_points(
+    clouds: Mapping[str, ViewCloud],
+    masks: Mapping[str, MaskResult | np.ndarray],
+    *,
+    erode: int = 2,
+    drop_skin: bool = True,
+    voxel: float = 0.0,
+    outliers: bool = True,
+) -> ContainerPoints:
+    """The points of each view's cloud whose pixel lies inside that view's container mask.
+
+    Parameters
+    ----------
+    clouds : mapping view -> ViewCloud (world frame, with ``pixels``)
+    masks : mapping view -> MaskResult or (h, w) bool
+    erode : int
+        Erode masks by this many pixels first: boundary pixels mix container and background.
+    drop_skin : bool
+        Drop skin-coloured points (the hand on the container).
+    voxel : float
+        Voxel down-sampling (m); 0 keeps every point.
+    outliers : bool
+        Statistical outlier removal (Open3D, 20 neighbours, 2 sigma).
+    """
+    import cv2
+
+    names = [n for n in clouds if n in masks]
+    pts, nrm, vid, conf = [], [], [], []
+    for i, n in enumerate(names):
+        m = masks[n]
+        if isinstance(m, MaskResult):
+            if m.status != "ok" or m.mask is None:
+                continue
+            m = m.mask
+        m = np.asarray(m, bool)
+        if erode > 0:
+            m = cv2.erode(m.astype(np.uint8), np.ones((2 * erode + 1,) * 2, np.uint8)).astype(bool)
+        c = clouds[n]
+        if c.frame != "world" or len(c) == 0:
+            continue
+        px = c.pixels
+        inb = (px[:, 1] < m.shape[0]) & (px[:, 0] < m.shape[1])
+        keep = np.zeros(len(c), bool)
+        keep[inb] = m[px[inb, 1], px[inb, 0]]
+        if drop_skin and keep.any():
+            col = c.colors[keep][None]
+            keep[np.flatnonzero(keep)[skin_mask(col)[0]]] = False
+        pts.append(c.points[keep])
+        nrm.append(c.normals[keep] if c.normals is not None else np.zeros((keep.sum(), 3)))
+        vid.append(np.full(int(keep.sum()), i))
+        conf.append(c.confidence[keep])
+    if not pts:
+        return ContainerPoints(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int), np.zeros(0), tuple(names))
+    P, N, V, Cf = (np.concatenate(a) for a in (pts, nrm, vid, conf))
+    from .pointfusion import remove_outliers, voxel_downsample
+
+    if voxel > 0 and len(P):
+        P, N, V, Cf = voxel_downsample(P, voxel, normals=N, view=V, confidence=Cf)
+    if outliers and len(P) > 30:
+        keep = remove_outliers(P, method="statistical")
+        P, N, V, Cf = P[keep], N[keep], V[keep], Cf[keep]
+    return ContainerPoints(P, N, V.astype(int), Cf, tuple(names))

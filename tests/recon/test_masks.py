@@ -1,0 +1,143 @@
+"""Masks: the given / depth / maskrcnn segmenters, the visual hull, container points."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.camera import Camera, Intrinsics, look_at
+from recon.clouds import CloudConfig, ViewFrame, fit_table_plane, view_cloud
+from recon.masks import (
+    MaskRCNNWeightsError,
+    container_points,
+    mask_iou,
+    segment_container,
+    segment_maskrcnn,
+    visual_hull,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _cam(eye, w=120, h=90) -> Camera:
+    K = np.array([[110.0, 0, (w - 1) / 2], [0, 110.0, (h - 1) / 2], [0, 0, 1]])
+    R, t = look_at(np.array(eye, float), np.zeros(3))
+    return Camera(Intrinsics(K, w, h), R, t)
+
+
+def _sphere_mask(cam: Camera, r: float = 0.08) -> np.ndarray:
+    o, d = cam.pixel_rays()
+    b = np.einsum("ij,ij->i", o, d)
+    disc = b * b - (np.einsum("ij,ij->i", o, o) - r * r)
+    return (disc > 0).reshape(cam.height, cam.width)
+
+
+def _surface_distance(mesh, points: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
+@pytest.fixture(scope="module")
+def synth_set(tmp_path_factory) -> Path:
+    """One synthetic recording (seed 5: a red cup, opaque), 2 frames, half resolution."""
+    out = tmp_path_factory.mktemp("synth10")
+    subprocess.run([sys.executable, "-m", "fusion.cli", "synth", str(out), "--n", "1", "--seed", "5",
+                    "--scale", "0.5", "--n-frames", "2", "--containers", "ccm", "--video", "png",
+                    "--workers", "1"], check=True, cwd=REPO, capture_output=True)
+    return out
+
+
+def _frames(root: Path, k: int):
+    from fusion.ccm import list_recordings
+    from fusion.fuse import view_frames
+
+    rec = list_recordings(root).recordings[0]
+    frames, problems = view_frames(rec, k)
+    assert not problems
+    return rec, frames
+
+
+def test_given_masks_checked_per_view():
+    fr = {"c1": ViewFrame("c1", None, np.zeros((6, 8, 3), np.uint8), None),
+          "c2": ViewFrame("c2", None, np.zeros((6, 8, 3), np.uint8), None),
+          "c3": ViewFrame("c3", None, np.zeros((6, 8, 3), np.uint8), None)}
+    good = np.zeros((6, 8), np.uint8)
+    good[2:4, 2:5] = 255
+    res = segment_container(fr, method="given", given={"c1": good, "c2": np.zeros((5, 8), np.uint8)})
+    assert res["c1"].status == "ok" and res["c1"].area == 6
+    assert res["c2"].status == "failed" and "8x5" in res["c2"].reason
+    assert res["c3"].status == "failed" and "no given mask" in res["c3"].reason
+
+
+def test_depth_without_plane_fails_with_reason():
+    fr = {"c1": ViewFrame("c1", None, np.zeros((6, 8, 3), np.uint8), None)}
+    res = segment_container(fr, method="depth", plane=None)
+    assert res["c1"].status == "failed" and "plane" in res["c1"].reason
+
+
+def test_visual_hull_flags_the_odd_mask():
+    cams = {n: _cam(e) for n, e in {"c1": (0.8, 0.6, 0.5), "c2": (-0.8, 0.6, 0.5), "c3": (0.0, 1.0, 0.2)}.items()}
+    masks = {n: _sphere_mask(c) for n, c in cams.items()}
+    hull = visual_hull(masks, cams, voxel=0.005, bounds=(np.full(3, -0.15), np.full(3, 0.15)))
+    assert not hull.inconsistent
+    assert min(hull.agreement.values()) > 0.85
+    vol = len(hull.centers) * 0.005**3
+    assert 4 / 3 * np.pi * 0.08**3 < vol < 2.0 * 4 / 3 * np.pi * 0.08**3  # a hull contains the object
+    bad = dict(masks)
+    bad["c2"] = np.roll(masks["c2"], 35, axis=1)
+    hull = visual_hull(bad, cams, voxel=0.005, bounds=(np.full(3, -0.3), np.full(3, 0.3)))
+    assert "c2" in hull.inconsistent
+
+
+def test_maskrcnn_code_path_and_missing_weights(tmp_path, monkeypatch):
+    fr = {"c1": ViewFrame("c1", None, np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8), None)}
+    res = segment_maskrcnn(fr, weights="random", min_score=0.0)
+    assert set(res) == {"c1"}
+    r = res["c1"]
+    assert r.status in ("ok", "failed") and (r.mask is None or r.mask.shape == (64, 80))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    with pytest.raises(MaskRCNNWeightsError, match="nothing can be downloaded"):
+        segment_maskrcnn(fr, weights=None)
+    with pytest.raises(MaskRCNNWeightsError, match="not found"):
+        segment_maskrcnn(fr, weights=tmp_path / "nope.pth")
+
+
+def test_depth_segmenter_on_synthetic(synth_set):
+    """Seed 5, recording 0 (a red cup held by the hand): IoU against the visible ground truth."""
+    import cv2
+
+    rec, frames = _frames(synth_set, 1)
+    posed = {n: f for n, f in frames.items() if f.camera is not None}
+    clouds = {n: view_cloud(f, config=CloudConfig(stride=2)) for n, f in posed.items()}
+    pl = fit_table_plane(np.concatenate([c.points for c in clouds.values()]),
+                         np.concatenate([c.normals for c in clouds.values()]))
+    scene = json.loads((synth_set / "_gt" / rec.id / "scene.json").read_text())
+    assert not scene["container"]["transparent"]
+    res = segment_container(posed, method="depth", plane=pl)
+    ious = []
+    for n, m in res.items():
+        gt = cv2.imread(str(synth_set / "_gt" / rec.id / "masks" / f"{n}_rgb_visible_0001.png"), 0) > 0
+        ious.append(mask_iou(m.mask, gt) if m.mask is not None else 0.0)
+    assert np.median(ious) >= 0.6, ious
+
+    # Container points from the ground-truth masks lie on the true surface.
+    import trimesh
+
+    gt_masks = {n: cv2.imread(str(synth_set / "_gt" / rec.id / "masks" / f"{n}_rgb_visible_0001.png"), 0) > 0
+                for n in posed}
+    cp = container_points(clouds, gt_masks, voxel=0.003)
+    assert len(cp) > 100 and cp.normals.shape == cp.points.shape
+    solid = trimesh.load(synth_set / "_gt" / rec.id / "container_solid.ply", force="mesh")
+    T = np.load(synth_set / "_gt" / rec.id / "container_poses.npy")[1]
+    local = (cp.points - T[:3, 3]) @ T[:3, :3]
+    d = _surface_distance(solid, local)
+    assert np.median(d) < 0.006, np.median(d)
