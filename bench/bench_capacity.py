@@ -1,0 +1,156 @@
+"""Capacity estimators on a synthetic set with exact ground truth; LoDE loop vs vectorised.
+
+Make a set first (any seed; say which in the numbers you report):
+
+    fillmass synth /tmp/cap_synth --n 24 --seed 7 --scale 0.5 --n-frames 3
+
+then
+
+    python bench/bench_capacity.py /tmp/cap_synth [--masks visible|amodal] [--frames 0 1 2]
+        [--estimators lode auto ...] [--points] [--lode-speed]
+
+(``auto`` uses the points, when given, only to tell a transparent container: its depth misses
+the fitted surface, and it gets a glass's walls.)
+
+Masks are the generator's ``_gt`` masks (``_gt/<id>/masks/c{n}_rgb_{visible,amodal}_NNNN.png``),
+cameras the recording's own calibration (read with :mod:`fusion.ccm`), so this measures the
+estimators on perfect segmentation. ``--points`` adds depth points: the recording's depth frames
+back-projected inside the (eroded) ``_gt`` visible mask — through glass that is the background,
+as a real depth camera gives. Ground truth is the generator's cavity capacity for every kind, so
+boxes are scored with ``box_capacity="cavity"`` here (CCM's own annotation of boxes is the outer
+volume; the difference is ~2 % for cardboard walls).
+
+Prints the CORSMAL capacity score ``mean(exp(-|est - gt| / gt))`` (-1 scores 0) per estimator,
+overall and per container kind, the median relative error, failures and seconds per recording.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusion.ccm import open_recording  # noqa: E402
+from recon.capacity import ESTIMATORS, CapacityObservation, FrameObservation, estimate_capacity  # noqa: E402
+from recon.lode import lode_centroid, lode_scan  # noqa: E402
+
+DEFAULT = ("lode", "lode_slices", "cylinder_silhouettes", "frustum_silhouettes", "box_silhouettes",
+           "revolution_silhouettes", "auto")
+
+
+def _ids(root: Path) -> list[str]:
+    return sorted(p.name for p in (root / "_gt").iterdir() if p.is_dir())
+
+
+def observation(root: Path, rid: str, *, masks: str, frames: list[int], points: bool):
+    rec = open_recording(root, rid)
+    gt_dir = root / "_gt" / rid
+    scene = json.loads((gt_dir / "scene.json").read_text())
+    out = []
+    for k in frames:
+        cams, ms, pts = {}, {}, []
+        for name in rec.rig.names:
+            view = rec.rig[name]
+            if not view.has_extrinsics:
+                continue
+            p = gt_dir / "masks" / f"{name}_rgb_{masks}_{k:04d}.png"
+            if not p.exists():
+                continue
+            m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0
+            cam = view.camera("rgb")
+            cams[name], ms[name] = cam, m
+            if points and m.any():
+                vis = cv2.imread(str(gt_dir / "masks" / f"{name}_rgb_visible_{k:04d}.png"),
+                                 cv2.IMREAD_GRAYSCALE) > 0
+                vis = cv2.erode(vis.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                depth = rec.frame(name, "depth", k)
+                v, u = np.nonzero(vis & np.isfinite(depth))
+                if len(u):
+                    pts.append(cam.back_project(np.column_stack([u, v]).astype(float), depth[v, u]))
+        out.append(FrameObservation(cams, ms, points=np.vstack(pts) if pts else None))
+    return CapacityObservation(tuple(out)), scene
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("root", type=Path)
+    ap.add_argument("--masks", choices=["visible", "amodal"], default="visible")
+    ap.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--estimators", nargs="+", default=list(DEFAULT), choices=ESTIMATORS)
+    ap.add_argument("--points", action="store_true",
+                    help="give the estimators depth points (name the *_points estimators to run them)")
+    ap.add_argument("--lode-speed", action="store_true", help="time the per-point loop port against the vectorised scan")
+    ap.add_argument("--verbose", action="store_true")
+    args = ap.parse_args()
+    est = list(args.estimators)
+
+    scores = defaultdict(lambda: defaultdict(list))
+    rel = defaultdict(list)
+    fails = defaultdict(int)
+    secs = defaultdict(list)
+    ids = _ids(args.root)
+    for rid in ids:
+        obs, scene = observation(args.root, rid, masks=args.masks, frames=args.frames, points=args.points)
+        gt = scene["capacity_m3"]
+        kind = scene["container"]["kind"]
+        res = estimate_capacity(obs, estimators=est, box_capacity="cavity")
+        line = [f"{rid} {kind:8s} gt {gt * 1e6:7.1f} mL"]
+        for name, r in res.items():
+            s = float(np.exp(-abs(r.capacity - gt) / gt)) if r.status == "ok" else 0.0
+            scores[name][kind].append(s)
+            scores[name]["all"].append(s)
+            secs[name].append(r.seconds)
+            if r.status == "ok":
+                rel[name].append((r.capacity - gt) / gt)
+            else:
+                fails[name] += 1
+            line.append(f"{name}={r.capacity * 1e6:.0f}" if r.status == "ok" else f"{name}=FAIL({r.reason[:40]})")
+        if args.verbose:
+            print(" ".join(line), flush=True)
+
+    kinds = sorted({k for d in scores.values() for k in d if k != "all"})
+    print(f"\n{len(ids)} recordings of {args.root}, _gt {args.masks} masks, frames {args.frames}"
+          f"{', depth points' if args.points else ''}\n")
+    head = "| estimator | score | " + " | ".join(kinds) + " | median rel. err. | failures | s / recording |"
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for name in est:
+        d = scores[name]
+        per = " | ".join(f"{np.mean(d[k]):.3f} (n={len(d[k])})" for k in kinds)
+        med = np.median(rel[name]) if rel[name] else float("nan")
+        print(f"| {name} | {np.mean(d['all']):.3f} | {per} | {med:+.3f} | {fails[name]} | {np.mean(secs[name]):.3f} |")
+
+    if args.lode_speed:
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+        from tests.recon.test_lode import lode_loop_reference
+
+        obs, _ = observation(args.root, ids[0], masks=args.masks, frames=[args.frames[0]], points=False)
+        f = obs.frames[0]
+        names = [n for n in ("c1", "c2") if n in f.masks]
+        cams, masks = [f.cameras[n] for n in names], [f.masks[n] for n in names]
+        c = lode_centroid(cams, masks)
+        t = time.perf_counter()
+        fast = lode_scan(cams, masks, c)
+        n_fast = 20
+        t = time.perf_counter()
+        for _ in range(n_fast):
+            fast = lode_scan(cams, masks, c)
+        t_fast = (time.perf_counter() - t) / n_fast
+        t = time.perf_counter()
+        width, height, *_ = lode_loop_reference(cams, masks, c)
+        t_loop = time.perf_counter() - t
+        same = width == fast.width and height == fast.height
+        print(f"\nLoDE on {ids[0]} (c1, c2): loop {t_loop:.2f} s, vectorised {t_fast * 1000:.1f} ms "
+              f"({t_loop / t_fast:.0f}x), same width and height: {same}")
+
+
+if __name__ == "__main__":
+    main()

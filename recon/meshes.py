@@ -1,0 +1,64 @@
+"""Closed-form solids shared by the forward model and the reconstruction: revolved profiles.
+
+A solid of revolution here is a closed counter-clockwise polygon in the ``(r, z)`` half-plane
+revolved about the ``z`` axis. Its mesh has ``segments`` flat facets, so every horizontal
+cross-section is a regular polygon inscribed in the smooth circle: the mesh's volume is exactly
+:func:`polygon_area_factor` times the smooth solid's (a sum of :func:`frustum_volume`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+__all__ = ["polygon_area_factor", "frustum_volume", "revolve_profile"]
+
+
+def polygon_area_factor(segments: int) -> float:
+    """Area of a regular ``segments``-gon inscribed in the unit circle, divided by pi.
+
+    A revolved polyline mesh with ``segments`` sections has exactly this fraction of the volume
+    of the smooth solid of revolution (each ring is a regular polygon and each band between two
+    rings is a frustum of similar polygons).
+    """
+    n = int(segments)
+    return float(n * np.sin(2 * np.pi / n) / (2 * np.pi))
+
+
+def frustum_volume(r0: np.ndarray, r1: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Volume of circular frustums with radii ``r0``, ``r1`` (m) and height ``h`` (m), m^3."""
+    r0, r1, h = np.asarray(r0, float), np.asarray(r1, float), np.asarray(h, float)
+    return np.pi * h / 3.0 * (r0 * r0 + r0 * r1 + r1 * r1)
+
+
+def revolve_profile(profile: np.ndarray, segments: int) -> trimesh.Trimesh:
+    """Revolve a closed counter-clockwise ``(r, z)`` polygon into a watertight solid.
+
+    Parameters
+    ----------
+    profile : (k, 2) float
+        ``(r, z)`` loop, metres; closed automatically when the last point is not the first.
+    segments : int
+        Angular sections.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        Watertight, outward normals.
+    """
+    profile = np.asarray(profile, dtype=np.float64)
+    if not np.allclose(profile[0], profile[-1]):
+        profile = np.vstack([profile, profile[:1]])
+    # Coincident neighbours (a joint landing on a sample) would leave zero-area slivers.
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(profile, axis=0), axis=1) > 1e-5])
+    keep[-1] = True
+    profile = profile[keep]
+    # Shoelace sign: revolve keeps normals outward only for counter-clockwise loops.
+    x, y = profile[:, 0], profile[:, 1]
+    area2 = np.sum(x[:-1] * y[1:] - x[1:] * y[:-1])
+    if area2 <= 0:
+        raise ValueError("profile must be a counter-clockwise (r, z) loop")
+    mesh = trimesh.creation.revolve(profile, sections=int(segments))
+    if not mesh.is_volume:
+        raise RuntimeError("revolved profile is not a watertight volume (degenerate profile?)")
+    return mesh

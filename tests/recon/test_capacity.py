@@ -1,0 +1,126 @@
+"""estimate_capacity: every estimator on rendered silhouettes, the CCM conventions, failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.capacity import (
+    DEFAULT_WALLS,
+    ESTIMATORS,
+    CapacityObservation,
+    FrameObservation,
+    estimate_capacity,
+)
+from recon.primitives import Box, Frustum, Revolution, pose_from_axis
+from tests.recon.test_fits import _rig, _visible_surface_points
+
+
+def _observation(prim, *, frames=1, points=False, **kw):
+    cams = _rig()
+    out = []
+    for k in range(frames):
+        # The container moves a little between frames, as in a handover.
+        T = np.array(prim.pose)
+        T[:3, 3] += [0.004 * k, -0.003 * k, 0.002 * k]
+        moved = type(prim)(**{**{f: getattr(prim, f) for f in prim.__dataclass_fields__}, "pose": T})
+        masks = {f"c{i + 1}": moved.silhouette(c, segments=128) for i, c in enumerate(cams)}
+        pts = nrm = None
+        if points:
+            pts, nrm = _visible_surface_points(moved, cams)
+        out.append(FrameObservation({f"c{i + 1}": c for i, c in enumerate(cams)}, masks, pts, nrm))
+    return CapacityObservation(tuple(out), **kw)
+
+
+CUP = Frustum(0.03, 0.044, 0.12, pose=pose_from_axis(np.array([0.01, 0.0, 0.06]), [0.05, 0.0, 1.0]))
+BOX = Box(0.14, 0.06, 0.2, pose=pose_from_axis(np.array([0.0, 0.01, 0.03]), [0, 0, 1.0], yaw=0.5))
+
+
+def test_auto_on_a_cup_gives_the_cavity_with_default_walls():
+    res = estimate_capacity(_observation(CUP, frames=2))["auto"]
+    assert res.status == "ok", res.reason
+    wall, bottom = DEFAULT_WALLS["round"]
+    assert res.capacity == pytest.approx(CUP.capacity(wall=wall, bottom=bottom), rel=0.08)
+    assert res.height == pytest.approx(0.12, rel=0.04)
+    assert res.width_top == pytest.approx(0.088, rel=0.06)
+    assert res.frames_used == 2 and np.isfinite(res.uncertainty)
+    assert not isinstance(res.primitive, Box)
+
+
+def test_auto_on_a_box_follows_the_annotation_convention():
+    obs = _observation(BOX)
+    outer = estimate_capacity(obs)["auto"]
+    assert outer.status == "ok" and isinstance(outer.primitive, Box) and outer.kind == "box"
+    assert outer.capacity == pytest.approx(BOX.outer_volume, rel=0.08)
+    cavity = estimate_capacity(obs, box_capacity="cavity")["auto"]
+    w, b = DEFAULT_WALLS["box"]
+    assert cavity.capacity == pytest.approx(outer.capacity * cavity.primitive.capacity(wall=w, bottom=b, lid=w)
+                                            / cavity.primitive.outer_volume, rel=1e-6)
+
+
+def test_walls_are_overridable_and_change_the_capacity():
+    obs = _observation(CUP)
+    thin = estimate_capacity(obs, estimators=["frustum_silhouettes"], walls={"round": (0.0, 0.0)})
+    thick = estimate_capacity(obs, estimators=["frustum_silhouettes"], walls={"round": (0.004, 0.02)})
+    p = thin["frustum_silhouettes"].primitive
+    assert thin["frustum_silhouettes"].capacity == pytest.approx(p.outer_volume, rel=1e-9)
+    assert thick["frustum_silhouettes"].capacity < 0.8 * thin["frustum_silhouettes"].capacity
+
+
+def test_a_stemmed_glass_holds_its_bowl():
+    z = np.array([0.0, 0.004, 0.008, 0.07, 0.075, 0.10, 0.13, 0.16])
+    r = np.array([0.035, 0.035, 0.004, 0.004, 0.018, 0.036, 0.04, 0.037])
+    glass = Revolution(z, r, stem_height=0.07, pose=pose_from_axis(np.array([0.0, 0.0, 0.03]), [0, 0, 1.0]))
+    res = estimate_capacity(_observation(glass))["auto"]
+    assert res.status == "ok" and res.kind == "stemmed"
+    wall, bottom = DEFAULT_WALLS["stemmed"]
+    assert res.capacity == pytest.approx(glass.capacity(wall=wall, bottom=bottom), rel=0.1)
+
+
+def test_every_estimator_runs_and_lode_is_the_seed_formula():
+    res = estimate_capacity(_observation(CUP, points=True), estimators=ESTIMATORS)
+    assert list(res) == list(ESTIMATORS)
+    for name, r in res.items():
+        assert r.status == "ok", (name, r.reason)
+        assert r.seconds >= 0
+    # The seed's LoDE capacity is an outer volume (no walls) from a too-tall height.
+    assert res["lode"].height > CUP.height
+    assert res["cylinder_points"].capacity == pytest.approx(CUP.capacity(wall=0.0015, bottom=0.006), rel=0.25)
+    assert res["frustum_points"].capacity == pytest.approx(CUP.capacity(wall=0.0015, bottom=0.006), rel=0.15)
+
+
+def test_failures_carry_reasons_and_minus_one():
+    cams = {f"c{i + 1}": c for i, c in enumerate(_rig())}
+    empty = {k: np.zeros((c.height, c.width), bool) for k, c in cams.items()}
+    obs = CapacityObservation.single(cams, empty)
+    res = estimate_capacity(obs, estimators=["lode", "frustum_silhouettes", "frustum_points", "auto"])
+    for name, r in res.items():
+        assert r.status == "failed" and r.capacity == -1.0 and r.height == -1.0 and r.reason, name
+    assert "points" in res["frustum_points"].reason
+    one_view = CapacityObservation.single({"c1": cams["c1"]}, {"c1": CUP.silhouette(cams["c1"])})
+    r = estimate_capacity(one_view, estimators=["auto", "lode"])
+    assert r["auto"].status == "failed" and "two views" in r["auto"].reason
+    assert r["lode"].status == "failed"
+    assert estimate_capacity(CapacityObservation(()))["auto"].status == "failed"
+    with pytest.raises(ValueError, match="unknown estimator"):
+        estimate_capacity(obs, estimators=["nonsense"])
+
+
+def test_known_kind_sets_the_walls_and_transparency_drops_the_points():
+    obs = _observation(CUP, points=True)
+    f = obs.frames[0]
+    glass = CapacityObservation((f,), kind="glass", transparent=True)
+    res = estimate_capacity(glass, estimators=["auto", "frustum_points"])
+    assert res["auto"].kind == "glass"
+    wall, bottom = DEFAULT_WALLS["glass"]
+    assert res["auto"].capacity == pytest.approx(res["auto"].primitive.capacity(wall=wall, bottom=bottom))
+    assert res["frustum_points"].status == "failed" and "transparent" in res["frustum_points"].reason
+
+
+def test_a_degenerate_fit_is_a_failure_not_a_tiny_capacity():
+    # Walls thicker than the cup leave a (near-)zero cavity: that is a failed estimate, not 0 mL.
+    obs = _observation(CUP)
+    res = estimate_capacity(obs, estimators=["frustum_silhouettes", "auto"], walls={"round": (0.043, 0.1)})
+    for name, r in res.items():
+        assert r.status == "failed" and r.capacity == -1.0, (name, r.capacity)
+        assert "implausible fit" in r.reason, r.reason

@@ -1,0 +1,148 @@
+"""Point and silhouette fits recover known primitives; the real LoDE pair within 5 %."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calib.calibfile import read_ccm_calibration
+from calib.camera import Camera, Intrinsics, look_at
+from recon.fit_points import fit_box_points, fit_revolution_points, fit_round_points, point_residuals
+from recon.fit_silhouettes import fit_silhouettes
+from recon.primitives import Box, Frustum, Revolution, pose_from_axis
+
+LODE_DIR = Path(__file__).resolve().parents[3] / "shared" / "data" / "lode_id15"
+
+
+def _rig(n: int = 3, size=(640, 480), f=700.0):
+    """Cameras like CCM's: all on one side, azimuths within ~50 degrees, low elevations."""
+    K = np.array([[f, 0, size[0] / 2], [0, f, size[1] / 2], [0, 0, 1]])
+    target = np.array([0.0, 0.0, 0.12])
+    cams = []
+    for az, el in zip(np.radians([-25, 25, 0])[:n], np.radians([12, 20, 8])[:n]):
+        eye = target + 0.75 * np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
+        cams.append(Camera(Intrinsics(K, *size), *look_at(eye, target)))
+    return cams
+
+
+def _visible_surface_points(prim, cams, n=4000, noise=0.001, rng=None):
+    """Points of the primitive's mesh facing the cameras (what depth sees), with noise."""
+    rng = np.random.default_rng(1) if rng is None else rng
+    m = prim.mesh(segments=96)
+    pts, face = m.sample(n, return_index=True)
+    nrm = m.face_normals[face]
+    keep = np.zeros(len(pts), bool)
+    for c in cams:
+        keep |= np.einsum("ij,ij->i", c.center - pts, nrm) > 0
+    pts, nrm = pts[keep], nrm[keep]
+    return pts + rng.normal(0, noise, pts.shape), nrm
+
+
+@pytest.mark.parametrize("dims", [(0.03, 0.045, 0.12), (0.035, 0.045, 0.06)])  # a tall and a squat cup
+def test_frustum_from_one_sided_points(dims):
+    rb, rt, h = dims
+    prim = Frustum(rb, rt, h, pose=pose_from_axis(np.array([0.01, 0.02, 0.05]), [0.15, -0.1, 1.0]))
+    pts, nrm = _visible_surface_points(prim, _rig())
+    side = np.abs((pts - prim.base_center) @ prim.axis) < h - 0.002  # lateral surface + the base
+    fit = fit_round_points(pts[side], nrm[side], kind="frustum")
+    assert fit.status == "ok", fit.reason
+    p = fit.primitive
+    assert abs(p.axis @ prim.axis) > np.cos(np.radians(3))
+    assert p.radius_top == pytest.approx(rt, abs=0.002)
+    assert p.radius_bottom == pytest.approx(rb, abs=0.003)
+    assert p.outer_volume == pytest.approx(prim.outer_volume, rel=0.12)
+    assert fit.rms < 0.002
+
+
+def test_point_fit_ignores_a_hand():
+    prim = Frustum(0.032, 0.042, 0.11, pose=pose_from_axis(np.array([0.0, 0.0, 0.05]), [0, 0, 1.0]))
+    pts, nrm = _visible_surface_points(prim, _rig())
+    pts = pts[((pts - prim.base_center) @ prim.axis) < 0.108]
+    rng = np.random.default_rng(3)
+    hand = prim.base_center + [0.0, -0.06, 0.06] + rng.normal(0, 0.012, (400, 3))
+    fit = fit_round_points(np.vstack([pts, hand]), kind="frustum")
+    assert fit.status == "ok"
+    assert fit.primitive.radius_top == pytest.approx(0.042, abs=0.004)
+
+
+def test_box_from_points_and_residuals():
+    box = Box(0.12, 0.06, 0.2, pose=pose_from_axis(np.array([0.0, 0.0, 0.05]), [0, 0, 1.0], yaw=0.4))
+    m = box.mesh()
+    pts = m.sample(3000)
+    assert np.abs(point_residuals(box, pts)).max() < 1e-9
+    fit = fit_box_points(pts + np.random.default_rng(0).normal(0, 0.0005, pts.shape))
+    assert fit.status == "ok"
+    dims = sorted([fit.primitive.width, fit.primitive.depth])
+    assert dims == pytest.approx([0.06, 0.12], abs=0.003)
+    assert fit.primitive.height == pytest.approx(0.2, abs=0.003)
+
+
+def test_revolution_from_points_along_a_known_axis():
+    z = np.array([0.0, 0.03, 0.08, 0.12])
+    r = np.array([0.025, 0.04, 0.045, 0.038])
+    rev = Revolution(z, r, pose=pose_from_axis(np.array([0.0, 0.0, 0.05]), [0, 0, 1.0]))
+    pts, _ = _visible_surface_points(rev, _rig(), noise=0.0005)
+    around = Frustum(0.03, 0.04, 0.12, pose=rev.pose)
+    fit = fit_revolution_points(pts, around, n_bins=24)
+    assert fit.status == "ok"
+    zz = np.linspace(0.01, 0.11, 11)
+    assert np.abs(fit.primitive.radius_at(zz) - rev.radius_at(zz)).max() < 0.003
+
+
+def test_too_few_points_fail_with_a_reason():
+    fit = fit_round_points(np.zeros((5, 3)))
+    assert fit.status == "failed" and "points" in fit.reason and fit.primitive is None
+
+
+@pytest.mark.parametrize("kind", ["frustum", "box"])
+def test_silhouette_fit_recovers_the_primitive(kind):
+    cams = _rig()
+    if kind == "frustum":
+        prim = Frustum(0.03, 0.044, 0.12, pose=pose_from_axis(np.array([0.01, 0.0, 0.06]), [0.1, 0.05, 1.0]))
+    else:
+        prim = Box(0.14, 0.06, 0.2, pose=pose_from_axis(np.array([0.0, 0.01, 0.03]), [0, 0, 1.0], yaw=0.5))
+    masks = [prim.silhouette(c, segments=128) for c in cams]
+    fit = fit_silhouettes(cams, masks, kind=kind)
+    assert fit.status == "ok", fit.reason
+    p = fit.primitive
+    assert p.height == pytest.approx(prim.height, rel=0.03)
+    assert p.outer_volume == pytest.approx(prim.outer_volume, rel=0.08)
+    assert fit.iou.min() > 0.93
+
+
+@pytest.mark.parametrize("notch", [False, True])
+def test_revolution_profile_of_a_stemmed_glass(notch):
+    cams = _rig()
+    z = np.array([0.0, 0.004, 0.008, 0.07, 0.075, 0.10, 0.13, 0.16])
+    r = np.array([0.035, 0.035, 0.004, 0.004, 0.018, 0.036, 0.04, 0.037])
+    glass = Revolution(z, r, stem_height=0.07, pose=pose_from_axis(np.array([0.0, 0.0, 0.03]), [0, 0, 1.0]))
+    masks = [glass.silhouette(c, segments=128) for c in cams]
+    if notch:  # a hand's notch in one view, halfway up the bowl
+        uv, _ = cams[0].project(glass.base_center + [0, 0, 0.11])
+        u, v = uv[0].astype(int)
+        masks[0][v - 6 : v + 6, u - 30 : u - 5] = False
+    fit = fit_silhouettes(cams, masks, kind="revolution")
+    assert fit.status == "ok", fit.reason
+    p = fit.primitive
+    tol = (0.015, 0.12) if notch else (0.008, 0.05)
+    assert p.stem_height == pytest.approx(0.07, abs=tol[0])
+    assert p.height == pytest.approx(0.16, abs=tol[0])
+    assert p.capacity(wall=0.0015, bottom=0.004) == pytest.approx(
+        glass.capacity(wall=0.0015, bottom=0.004), rel=tol[1])
+
+
+@pytest.mark.skipif(not LODE_DIR.is_dir(), reason=f"{LODE_DIR} not found")
+def test_silhouette_fit_on_the_real_lode_pair():
+    """Object 15 of the CORSMAL Containers set: a glass bottle 295 mm tall and 77.1 mm wide."""
+    cams = [read_ccm_calibration(LODE_DIR / "calibration" / f"c{i}_calib.pickle").camera("rgb")
+            for i in (1, 2)]
+    masks = [cv2.imread(str(LODE_DIR / "masks" / f"c{i}_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+             for i in (1, 2)]
+    fit = fit_silhouettes(cams, masks, kind="revolution")
+    assert fit.status == "ok", fit.reason
+    p = fit.primitive
+    assert p.height == pytest.approx(0.295, rel=0.05)
+    assert p.max_width == pytest.approx(0.0771, rel=0.05)
