@@ -1,0 +1,811 @@
+"""From CCM recordings to the official submission: capacity, filling type and level, masses.
+
+Per recording (:func:`process_recording`): the capacity from the views (``recon.capacity``, fed
+by ``recon.masks`` and ``recon.clouds``; where those modules are not there, the capacity is -1
+with the reason, never a prior), the filling type and level from the sound (the shipped audio
+model by default, the VGGish-embedding model when the root has embeddings and one is given), the
+filling mass from both (:mod:`fusion.mass`), and the submission row in the official units.
+
+:func:`run_pipeline` does that for a whole root, serially or on a Dask cluster (local processes
+or an existing scheduler), with a per-recording cache:
+
+- an entry is keyed by the content of the files the estimators read for that recording (the
+  audio, the video files, the depth PNGs of the frames used, the calibration as read), the
+  options, the model folders' content and the estimators' source code, so a re-run redoes
+  nothing and a change of any of them redoes what it touches;
+- an entry is written atomically (temporary file, fsync, rename) as soon as its recording is
+  done, so a run killed at any point (SIGKILL included) loses at most the recordings in flight;
+- an entry carries a digest of its payload: a corrupt one is reported and recomputed;
+- the CSV is written once, atomically, at the end; a lock file (``flock``) stops a second run on
+  the same output with a clear message (the kernel drops the lock when a run dies).
+
+Bad recordings are reported and get a row of -1 (not estimated), and each recording is opened
+afresh, so nothing of one leaks into the next.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .atomic import write_atomic
+from .mass import DensityTable, density_table, mass_from_probabilities
+from .scores import SUBMISSION_COLUMNS, write_submission
+
+__all__ = [
+    "PipelineConfig",
+    "PipelineError",
+    "PipelineLockError",
+    "RecordingResult",
+    "PipelineReport",
+    "ResultCache",
+    "process_recording",
+    "recording_inputs",
+    "cache_key",
+    "code_state",
+    "capacity_observation",
+    "run_pipeline",
+    "CACHE_FORMAT",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+ASSETS = REPO / "assets"
+CACHE_FORMAT = "fillmass-pipeline-cache"
+_CACHE_VERSION = 1
+
+
+class PipelineError(RuntimeError):
+    """The run cannot start: a bad root, model, option or output."""
+
+
+class PipelineLockError(PipelineError):
+    """Another run holds the output's lock."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """What a run estimates and with which models (every field enters the cache key).
+
+    Attributes
+    ----------
+    estimators : tuple[str, ...]
+        Capacity estimators (``recon.capacity.ESTIMATORS``); the first one that succeeds fills
+        the submission.
+    masks : {"depth", "given", "maskrcnn"}
+        Container masks for the capacity (see ``recon.masks``).
+    frames : tuple[int, ...]
+        Frame indices the capacity is estimated on (each fitted alone, the median kept); only
+        these frames are decoded.
+    mask_dir : Path or None
+        For ``masks="given"``: ``<mask_dir>/<id>/masks/<view>_rgb_visible_NNNN.png`` (the layout
+        of a synthetic set's ``_gt``).
+    audio_model : Path or None
+        Model folder for raw audio (``fillmass audio train``); None: no type and level.
+    embedding_model : Path or None
+        Model folder trained on VGGish embeddings; used when the recording has one in
+        ``embeddings``.
+    embeddings : Path or None
+        Folder of ``<id>.npy`` (T, 128) embeddings (default: ``ROOT/embeddings`` if it exists).
+    densities : {"ccm2021", "seed", "ccm2020"}
+        Density table (:func:`fusion.mass.density_table`).
+    mass : {"argmax", "expectation"}
+        Filling mass from the decided type and level, or their expectation.
+    threads : int
+        CPU threads of torch inside one recording (the same in every worker, so that serial and
+        parallel runs compute alike).
+    """
+
+    estimators: tuple[str, ...] = ("auto",)
+    masks: Literal["depth", "given", "maskrcnn"] = "depth"
+    frames: tuple[int, ...] = (0,)
+    mask_dir: Path | None = None
+    audio_model: Path | None = ASSETS / "audio_model"
+    embedding_model: Path | None = None
+    embeddings: Path | None = None
+    densities: Literal["ccm2021", "seed", "ccm2020"] = "ccm2021"
+    mass: Literal["argmax", "expectation"] = "argmax"
+    threads: int = 1
+
+
+@dataclass
+class RecordingResult:
+    """What the pipeline found for one recording (JSON-able, picklable).
+
+    ``row`` holds the submission columns in the official units; ``tasks`` per task
+    (capacity, audio, filling mass, container mass) ``{"status": "ok" | "failed", "reason": ...}``.
+    """
+
+    id: str
+    row: dict[str, float]
+    tasks: dict[str, dict[str, str]] = field(default_factory=dict)
+    capacity: dict[str, dict] = field(default_factory=dict)
+    audio: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    error: str | None = None
+    code: dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RecordingResult":
+        return cls(**d)
+
+
+@dataclass
+class PipelineReport:
+    """What a run did."""
+
+    out: Path
+    n: int
+    computed: list[str]
+    cached: list[str]
+    bad: dict[str, str]
+    corrupt: list[str]
+    seconds: float
+    results: dict[str, RecordingResult]
+
+    def summary(self) -> str:
+        per = self.seconds / len(self.computed) if self.computed else float("nan")
+        return (f"{self.n} recording(s): {len(self.computed)} computed, {len(self.cached)} from the cache, "
+                f"{len(self.bad)} bad" + (f", {len(self.corrupt)} corrupt cache entries recomputed" if self.corrupt else "")
+                + f"; {self.seconds:.1f} s" + (f" ({per:.2f} s per computed recording)" if self.computed else ""))
+
+
+# --------------------------------------------------------------------------------------------
+# Hashing
+
+
+def _hash_file(h, path: Path) -> None:
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+
+
+def _digest_files(paths: Iterable[Path], *, base: Path | None = None) -> str:
+    h = hashlib.blake2b(digest_size=20)
+    for p in sorted(paths, key=str):
+        name = str(p.relative_to(base)) if base is not None else str(p)
+        h.update(name.encode() + b"\0")
+        _hash_file(h, p)
+        h.update(b"\1")
+    return h.hexdigest()
+
+
+def model_digest(folder: Path | None) -> str:
+    """Content digest of a model folder (every file in it), or ``"none"``."""
+    if folder is None:
+        return "none"
+    folder = Path(folder)
+    if not folder.is_dir():
+        return f"missing:{folder}"
+    return _digest_files([p for p in folder.rglob("*") if p.is_file()], base=folder)
+
+
+_CODE_PACKAGES = ("calib", "audio", "recon")
+_CODE_FUSION = ("fusion/ccm.py", "fusion/mass.py", "fusion/pipeline.py", "fusion/scores.py")
+_CODE_OPTIONAL = ("recon/capacity.py", "recon/masks.py", "recon/clouds.py", "fusion/fuse.py")
+_FILE_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return "absent"
+    memo = (str(path), st.st_mtime_ns, st.st_size)
+    if memo not in _FILE_DIGESTS:
+        h = hashlib.blake2b(digest_size=16)
+        _hash_file(h, path)
+        _FILE_DIGESTS[memo] = h.hexdigest()
+    return _FILE_DIGESTS[memo]
+
+
+def code_state() -> dict[str, str]:
+    """Digest of each source file the estimators ran on (the modules of calib, audio and recon
+    this process imported, the fusion modules of the pipeline) and of the capacity modules,
+    ``"absent"`` where missing: an entry is redone when one of them changes or appears. Only
+    the modules imported count, so an edit elsewhere in the tree keeps the cache."""
+    files = set(_CODE_FUSION) | set(_CODE_OPTIONAL)
+    for name, mod in list(sys.modules.items()):
+        if name.split(".")[0] in _CODE_PACKAGES:
+            f = getattr(mod, "__file__", None)
+            if f:
+                try:
+                    files.add(Path(f).resolve().relative_to(REPO).as_posix())
+                except ValueError:
+                    pass
+    return {rel: _file_digest(REPO / rel) for rel in sorted(files)}
+
+
+def _code_matches(state: dict[str, str]) -> bool:
+    return bool(state) and all(_file_digest(REPO / rel) == d for rel, d in state.items())
+
+
+def _embedding_path(config: PipelineConfig, root: Path, rid: str) -> Path | None:
+    folder = config.embeddings if config.embeddings is not None else root / "embeddings"
+    if config.embedding_model is None or not Path(folder).is_dir():
+        return None
+    p = Path(folder) / f"{rid.replace('/', '_')}.npy"
+    return p if p.is_file() else None
+
+
+def recording_inputs(rec, config: PipelineConfig, root: Path) -> list[Path]:
+    """The files the estimators read for one recording: audio, video files, the depth (or PNG
+    frame) files of the frame used, and the embedding file if one is used."""
+    files: list[Path] = []
+    if rec.audio_path is not None:
+        files.append(rec.audio_path)
+    for view, streams in rec.sources.items():
+        for stream, src in streams.items():
+            if src.is_video:
+                files.append(src.path)
+            else:
+                pngs = src._png_list()
+                files += [pngs[min(k, len(pngs) - 1)][1] for k in config.frames if pngs and k >= 0]
+        if config.masks == "given":
+            files += [p for k in config.frames if (p := _given_mask(config.mask_dir, rec.id, view, k)) is not None]
+    emb = _embedding_path(config, root, rec.id)
+    if emb is not None:
+        files.append(emb)
+    return files
+
+
+def _rig_text(rig) -> str:
+    """The calibration as read (what the pickles gave), canonically."""
+    parts = []
+    for name in sorted(rig.names):
+        v = rig[name]
+        for imager in sorted(v.intrinsics):
+            i = v.intrinsics[imager]
+            parts.append(f"{name}/{imager}: K={np.asarray(i.K).tolist()} size={i.width}x{i.height} "
+                         f"dist={np.asarray(i.dist).tolist()}")
+            if v.extrinsics is not None:
+                R, t = v.extrinsics[imager]
+                parts.append(f"  R={np.asarray(R).tolist()} t={np.asarray(t).tolist()}")
+    return "\n".join(parts)
+
+
+def cache_key(rec, config: PipelineConfig, root: Path, *, models: str) -> str:
+    """Digest of one recording's inputs (content), calibration, the options and the models (the
+    code is checked per entry, :func:`code_state`)."""
+    h = hashlib.blake2b(digest_size=20)
+    h.update(f"{CACHE_FORMAT}/{_CACHE_VERSION}\0{rec.id}\0{rec.layout}\0".encode())
+    h.update(json.dumps(_config_json(config), sort_keys=True).encode())
+    h.update(f"\0models={models}\0".encode())
+    h.update(_rig_text(rec.rig).encode())
+    h.update(b"\0inputs=" + _digest_files(recording_inputs(rec, config, root), base=root).encode())
+    return h.hexdigest()
+
+
+def _config_json(config: PipelineConfig) -> dict:
+    d = asdict(config)
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# The cache
+
+
+class ResultCache:
+    """One JSON file per recording: ``{format, version, id, key, digest, result}``.
+
+    Parameters
+    ----------
+    folder : Path
+    """
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def path(self, rid: str) -> Path:
+        return self.folder / (rid.replace("/", "__") + ".json")
+
+    @staticmethod
+    def _payload_digest(result: dict) -> str:
+        return hashlib.blake2b(json.dumps(result, sort_keys=True).encode(), digest_size=20).hexdigest()
+
+    def get(self, rid: str, key: str) -> tuple[RecordingResult | None, str | None]:
+        """``(result, None)`` on a valid entry for ``key``; ``(None, None)`` when there is none or
+        it is for other inputs; ``(None, reason)`` when the entry is corrupt."""
+        p = self.path(rid)
+        if not p.is_file():
+            return None, None
+        try:
+            entry = json.loads(p.read_text())
+            if not isinstance(entry, dict) or entry.get("format") != CACHE_FORMAT:
+                return None, f"{p}: not a fillmass cache entry"
+            if entry.get("version") != _CACHE_VERSION or entry.get("key") != key or entry.get("id") != rid:
+                return None, None  # stale: other inputs, options or code
+            if entry.get("digest") != self._payload_digest(entry["result"]):
+                return None, f"{p}: digest mismatch (corrupt entry)"
+            result = RecordingResult.from_json(entry["result"])
+            if not _code_matches(result.code):
+                return None, None  # stale: the estimators' code changed
+            return result, None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
+            return None, f"{p}: unreadable ({type(e).__name__}: {e})"
+
+    def put(self, key: str, result: RecordingResult) -> Path:
+        payload = result.to_json()
+        entry = {"format": CACHE_FORMAT, "version": _CACHE_VERSION, "id": result.id, "key": key,
+                 "digest": self._payload_digest(payload), "result": payload}
+        return write_atomic(self.path(result.id), lambda tmp: tmp.write_text(json.dumps(entry)))
+
+
+class _OutputLock:
+    """``flock`` on ``<out>.lock``: a second run on the same output is refused; dropped by the
+    kernel when the holder dies, so a killed run never blocks the next."""
+
+    def __init__(self, out: Path):
+        self.path = out.with_name(out.name + ".lock")
+        self.fd: int | None = None
+
+    def __enter__(self):
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise PipelineLockError(f"{self.path}: another `fillmass estimate` (pid {holder}) is writing "
+                                    f"{self.path.with_name(self.path.name[:-5])}; wait for it or choose another --out") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        if self.fd is not None:
+            os.close(self.fd)  # closing drops the flock; the file stays (removing it would race)
+            self.fd = None
+
+
+# --------------------------------------------------------------------------------------------
+# One recording
+
+
+_MODELS: dict[tuple[str, str], object] = {}
+
+
+def _ensemble(folder: Path):
+    """The model folder's ensemble, loaded once per process (per content)."""
+    from audio.ensemble import load_ensemble
+
+    # keyed by the files' identity (size, mtime), not their digest: this runs per recording
+    files = sorted(p for p in Path(folder).rglob("*") if p.is_file())
+    key = (str(Path(folder).resolve()), str([(p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files]))
+    if key not in _MODELS:
+        _MODELS.clear()
+        _MODELS[key] = load_ensemble(folder)
+    return _MODELS[key]
+
+
+def _failed(reason: str) -> dict[str, str]:
+    return {"status": "failed", "reason": reason}
+
+
+_OK = {"status": "ok", "reason": ""}
+
+
+def _given_mask(mask_dir: Path | None, rid: str, view: str, k: int) -> Path | None:
+    if mask_dir is None:
+        return None
+    p = Path(mask_dir) / rid.replace("/", "_") / "masks" / f"{view}_rgb_visible_{k:04d}.png"
+    return p if p.is_file() else None
+
+
+def capacity_observation(rec, *, frames: tuple[int, ...] = (0,), masks: str = "depth",
+                         mask_dir: Path | None = None):
+    """A ``recon.capacity.CapacityObservation`` of some frames of a recording.
+
+    Per frame: the views' :class:`recon.clouds.ViewFrame` (``fusion.fuse.view_frames``), their
+    clouds (world frame, posed views only), the table plane fitted to them (never assumed), the
+    container masks (``recon.masks.segment_container``: ``given`` reads
+    ``mask_dir/<id>/masks/<view>_rgb_visible_NNNN.png``) and the container points inside them.
+
+    Returns
+    -------
+    observation : CapacityObservation
+    notes : list[str]
+        Views or frames that could not be used, and why.
+
+    Raises
+    ------
+    ImportError
+        When ``recon.capacity``, ``recon.masks``, ``recon.clouds`` or ``fusion.fuse`` is not there.
+    """
+    from recon.capacity import CapacityObservation, FrameObservation
+    from recon.clouds import PlaneNotFoundError, fit_table_plane, view_cloud
+    from recon.masks import container_points, segment_container
+
+    from .fuse import view_frames
+
+    notes: list[str] = []
+    observed = []
+    for k in frames:
+        vfs, problems = view_frames(rec, k)
+        notes += [f"frame {k} {v}: {why}" for v, why in problems.items()]
+        posed = {v: f for v, f in vfs.items() if f.camera is not None}
+        if not posed:
+            notes.append(f"frame {k}: no view with extrinsics")
+            continue
+        clouds = {v: view_cloud(f) for v, f in posed.items() if f.depth is not None}
+        plane = None
+        if clouds:
+            pts = np.concatenate([c.points for c in clouds.values()])
+            nrm = [c.normals for c in clouds.values()]
+            nrm = np.concatenate(nrm) if all(n is not None for n in nrm) else None
+            try:
+                plane = fit_table_plane(pts, nrm)
+            except PlaneNotFoundError as e:
+                notes.append(f"frame {k}: no table plane ({e})")
+        given = None
+        if masks == "given":
+            import cv2
+
+            given = {}
+            for v in posed:
+                p = _given_mask(mask_dir, rec.id, v, k)
+                given[v] = None if p is None else cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        results = segment_container(posed, method=masks, plane=plane, given=given)
+        ok = {v: r for v, r in results.items() if r.status == "ok" and r.mask is not None}
+        notes += [f"frame {k} {v}: mask failed ({r.reason})" for v, r in results.items() if v not in ok]
+        if not ok:
+            continue
+        cp = container_points({v: c for v, c in clouds.items() if v in ok}, ok) if clouds else None
+        has_pts = cp is not None and len(cp.points) > 0
+        observed.append(FrameObservation(
+            cameras={v: posed[v].camera for v in ok}, masks={v: r.mask for v, r in ok.items()},
+            points=cp.points if has_pts else None, normals=cp.normals if has_pts else None,
+            table=(np.asarray(plane.normal, float), float(plane.offset)) if plane is not None else None))
+    return CapacityObservation(tuple(observed)), notes
+
+
+def _primitive_json(primitive) -> dict | None:
+    """The fitted shape as JSON (``recon.simexport.primitive_to_dict``), for ``fillmass export``."""
+    if primitive is None:
+        return None
+    try:
+        from recon.simexport import ExportError, primitive_to_dict
+    except ImportError:
+        return None
+    try:
+        return primitive_to_dict(primitive)
+    except ExportError:
+        return None
+
+
+def _capacity(rec, config: PipelineConfig) -> tuple[dict[str, str], dict[str, dict], dict | None]:
+    """(task status, per-estimator summaries, chosen estimate) for one recording."""
+    from .ccm import RecordingError
+
+    try:
+        from recon.capacity import estimate_capacity
+
+        obs, notes = capacity_observation(rec, frames=tuple(config.frames), masks=config.masks,
+                                          mask_dir=config.mask_dir)
+    except ImportError as e:
+        return _failed(f"no capacity estimator available: {e}"), {}, None
+    except RecordingError as e:
+        return _failed(f"frames unreadable: {e}"), {}, None
+    if not obs.frames:
+        return _failed("no frame with a container mask" + (f" ({'; '.join(notes)})" if notes else "")), {}, None
+    estimates = estimate_capacity(obs, estimators=tuple(config.estimators))
+    out: dict[str, dict] = {}
+    chosen = None
+    for name, est in estimates.items():
+        d = {"capacity": float(est.capacity), "width_top": float(est.width_top),
+             "width_bottom": float(est.width_bottom), "height": float(est.height),
+             "uncertainty": float(est.uncertainty), "status": est.status, "reason": est.reason,
+             "seconds": float(est.seconds), "estimator": est.estimator,
+             "kind": str(getattr(est, "kind", "") or ""), "frames_used": int(getattr(est, "frames_used", 0) or 0),
+             "primitive": _primitive_json(est.primitive)}
+        out[name] = d
+        if chosen is None and est.status == "ok" and est.capacity > 0:
+            chosen = d
+    if chosen is None:
+        reasons = "; ".join(f"{k}: {v['reason']}" for k, v in out.items()) or "no estimate returned"
+        return _failed(f"capacity not estimated ({reasons})"), out, None
+    st = dict(_OK)
+    st["reason"] = f"{chosen['estimator']}" + (f"; {'; '.join(notes)}" if notes else "")
+    return st, out, chosen
+
+
+def _audio(rec, config: PipelineConfig, root: Path) -> tuple[dict[str, str], dict]:
+    """(task status, {type_proba, level_proba, filling_type, filling_level, model})."""
+    from audio.classifiers import EmbeddingError, ModelFileError
+    from audio.features import FeatureError
+    from audio.io import AudioFileError
+
+    from .ccm import RecordingError
+
+    emb = _embedding_path(config, root, rec.id)
+    try:
+        if emb is not None:
+            from audio.embeddings import read_embedding
+
+            ens, item, model = _ensemble(config.embedding_model), read_embedding(emb), config.embedding_model
+        elif config.audio_model is not None:
+            ens, item, model = _ensemble(config.audio_model), rec.audio(), config.audio_model
+        else:
+            return _failed("no audio model given"), {}
+        if ens.input != ("embedding" if emb is not None else "audio"):
+            return _failed(f"{model} reads {ens.input}, not {'embeddings' if emb is not None else 'audio'}"), {}
+        pred = ens.predict([item], sources=[rec.id])
+    except (RecordingError, AudioFileError, FeatureError, EmbeddingError, ModelFileError) as e:
+        return _failed(str(e)), {}
+    return dict(_OK), {"type_proba": [float(v) for v in pred.type_proba[0]],
+                       "level_proba": [float(v) for v in pred.level_proba[0]],
+                       "filling_type": int(pred.filling_type[0]), "filling_level": int(pred.filling_level[0]),
+                       "model": str(model), "input": ens.input}
+
+
+def _row(rid: str, capacity: dict | None, audio: dict, mass_kg: float | None) -> dict[str, float]:
+    row = {c: -1.0 for c in SUBMISSION_COLUMNS}
+    row["Configuration ID"] = int(rid) if rid.isdigit() else -1
+    if capacity is not None:
+        row["Container capacity"] = capacity["capacity"] * 1e6  # m^3 -> mL
+        for col, k in (("Width at the top", "width_top"), ("Width at the bottom", "width_bottom"), ("Height", "height")):
+            if capacity[k] > 0:
+                row[col] = capacity[k] * 1e3  # m -> mm
+    if audio:
+        for col, p in zip(("None", "Pasta", "Rice", "Water"), audio["type_proba"]):
+            row[col] = p
+        for col, p in zip(("Empty", "Half-full", "Full"), audio["level_proba"]):
+            row[col] = p
+        row["Filling type"], row["Filling level"] = audio["filling_type"], audio["filling_level"]
+    if mass_kg is not None:
+        row["Filling mass"] = mass_kg * 1e3  # kg -> g
+    return row
+
+
+def process_recording(root: str | Path, rid: str, config: PipelineConfig) -> RecordingResult:
+    """Everything for one recording, opened afresh (never raises for bad input: a recording that
+    cannot be opened comes back with ``error`` set and a row of -1)."""
+    from .ccm import RecordingError, open_recording
+
+    t0 = time.perf_counter()
+    root = Path(root)
+    try:
+        import torch
+
+        torch.set_num_threads(max(1, int(config.threads)))
+    except ImportError:
+        pass
+    try:
+        rec = open_recording(root, rid)
+    except RecordingError as e:
+        return RecordingResult(rid, _row(rid, None, {}, None), error=str(e), seconds=time.perf_counter() - t0)
+    tasks: dict[str, dict[str, str]] = {}
+    # An estimator that breaks on one recording must not stop the others: the failure is that
+    # task's status, with the exception named.
+    try:
+        tasks["capacity"], per_estimator, chosen = _capacity(rec, config)
+    except Exception as e:  # noqa: BLE001
+        tasks["capacity"], per_estimator, chosen = _failed(f"capacity estimator failed: {type(e).__name__}: {e}"), {}, None
+    try:
+        tasks["audio"], audio = _audio(rec, config, root)
+    except Exception as e:  # noqa: BLE001
+        tasks["audio"], audio = _failed(f"audio model failed: {type(e).__name__}: {e}"), {}
+    mass = None
+    if chosen is not None and audio:
+        table: DensityTable = density_table(config.densities)
+        mass = mass_from_probabilities(chosen["capacity"], audio["type_proba"], audio["level_proba"],
+                                       audio["filling_type"], audio["filling_level"], method=config.mass,
+                                       densities=table)
+        tasks["filling mass"] = {"status": "ok", "reason": f"{config.mass}, densities {table.densities()[1]}"}
+    else:
+        missing = [t for t, ok in (("capacity", chosen is not None), ("type and level", bool(audio))) if not ok]
+        tasks["filling mass"] = _failed(f"needs the {' and the '.join(missing)}")
+    tasks["container mass"] = _failed("no container-mass estimator")
+    row = _row(rec.id, chosen, audio, mass)
+    seconds = time.perf_counter() - t0
+    row["Execution time"] = seconds * 1e3  # the official form's unit: ms
+    return RecordingResult(rec.id, row, tasks, per_estimator, audio, seconds, code=code_state())
+
+
+# --------------------------------------------------------------------------------------------
+# A root
+
+
+def _bad_result(rid: str, reason: str) -> RecordingResult:
+    return RecordingResult(rid, _row(rid, None, {}, None), error=reason)
+
+
+def _check_models(config: PipelineConfig) -> None:
+    """Load the model folders once here, so that a bad one stops the run with its message
+    instead of failing every recording."""
+    from audio.classifiers import ModelFileError
+
+    for m in (config.audio_model, config.embedding_model):
+        if m is not None:
+            try:
+                _ensemble(m)
+            except ModelFileError as e:
+                raise PipelineError(str(e)) from e
+
+
+def _execute_serial(jobs, root, config, on_done):
+    for rid in jobs:
+        on_done(rid, process_recording(root, rid, config))
+
+
+def _execute_dask(jobs, root, config, on_done, *, keys: dict[str, str], workers: int, scheduler: str | None):
+    import logging
+
+    from distributed import Client, KilledWorker, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout="30s")
+        except (OSError, TimeoutError) as e:
+            raise PipelineError(f"cannot reach the Dask scheduler {scheduler}: {e}") from e
+    else:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_port=0, silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        # the key names the inputs too: a shared scheduler must not hand one run another's result
+        futures = {client.submit(process_recording, str(root), rid, config, key=f"fillmass-{rid}-{keys[rid][:16]}",
+                                 pure=False): rid for rid in jobs}
+        for fut in as_completed(futures):
+            rid = futures[fut]
+            try:
+                res = fut.result()
+            except KilledWorker as e:
+                res = _bad_result(rid, f"its worker died repeatedly ({e})")
+            except Exception as e:  # noqa: BLE001 - a task lost to the cluster is that recording's failure
+                res = _bad_result(rid, f"the Dask task failed: {type(e).__name__}: {e}")
+            on_done(rid, res)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_pipeline(root: str | Path, out: str | Path, config: PipelineConfig = PipelineConfig(), *,
+                 workers: int = 0, scheduler: str | None = None, cache: str | Path | None = None,
+                 progress: bool = True, log: Callable[[str], None] | None = None) -> PipelineReport:
+    """Estimate every recording of a CCM root and write the submission CSV ``out``.
+
+    Parameters
+    ----------
+    root : Path
+        CCM root (see :func:`fusion.ccm.list_recordings`).
+    out : Path
+        Submission CSV to write (atomically, at the end).
+    config : PipelineConfig
+    workers : int
+        0: in this process; N >= 1: a local Dask cluster of N worker processes.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of an existing Dask scheduler (overrides ``workers``).
+    cache : Path, optional
+        Cache folder (default ``<out>.cache`` beside the CSV).
+    progress : bool
+        Progress bar (recordings done, rate, time left) on stderr.
+    log : callable, optional
+        Where report lines go (default: stderr).
+
+    Raises
+    ------
+    PipelineError
+        The root is not a CCM root, a model folder is unusable, the output is locked.
+    """
+    from .ccm import RecordingError, list_recordings
+
+    log = log or (lambda s: print(s, file=sys.stderr))
+    t0 = time.perf_counter()
+    root, out = Path(root), Path(out)
+    if scheduler is not None and not scheduler.startswith("tcp://"):
+        raise PipelineError(f"--scheduler must be tcp://HOST:PORT, got {scheduler!r}")
+    if workers < 0:
+        raise PipelineError("--workers must be >= 0")
+    if not config.frames or any(k < 0 for k in config.frames):
+        raise PipelineError(f"--frames must be indices >= 0, got {config.frames}")
+    if config.masks == "given" and config.mask_dir is None:
+        raise PipelineError("--masks given needs --mask-dir")
+    try:
+        density_table(config.densities)
+    except ValueError as e:
+        raise PipelineError(str(e)) from e
+    try:
+        listing = list_recordings(root)
+    except RecordingError as e:
+        raise PipelineError(str(e)) from e
+    cache_dir = Path(cache) if cache is not None else out.with_name(out.name + ".cache")
+    try:
+        with _OutputLock(out):
+            store = ResultCache(cache_dir)
+            # temporary files of a run that was killed while writing (only lock holders write here)
+            for stale in [*cache_dir.glob(".*.tmp"), *out.parent.glob(f".{out.name}.*.tmp")]:
+                stale.unlink(missing_ok=True)
+            models = model_digest(config.audio_model) + "+" + model_digest(config.embedding_model)
+            results: dict[str, RecordingResult] = {}
+            bad: dict[str, str] = {}
+            for e in listing.errors:
+                bad[e.recording] = str(e)
+                log(f"skipped: {e}")
+                if e.recording.isdigit():
+                    results[e.recording] = _bad_result(e.recording, str(e))
+            keys: dict[str, str] = {}
+            cached, corrupt, todo = [], [], []
+            for rec in listing.recordings:
+                try:
+                    keys[rec.id] = cache_key(rec, config, root, models=models)
+                except (OSError, RecordingError) as e:
+                    bad[rec.id] = f"recording {rec.id}: cannot read its files ({e})"
+                    log(f"skipped: {bad[rec.id]}")
+                    results[rec.id] = _bad_result(rec.id, bad[rec.id])
+                    continue
+                hit, problem = store.get(rec.id, keys[rec.id])
+                if problem:
+                    corrupt.append(rec.id)
+                    log(f"cache: {problem}; recomputing")
+                if hit is not None:
+                    results[rec.id] = hit
+                    cached.append(rec.id)
+                else:
+                    todo.append(rec.id)
+            computed: list[str] = []
+            if todo:
+                _check_models(config)
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(todo), desc="estimate", unit="rec", file=sys.stderr, disable=not progress,
+                           dynamic_ncols=True)
+
+                def on_done(rid: str, res: RecordingResult) -> None:
+                    results[rid] = res
+                    if res.error is None:
+                        store.put(keys[rid], res)
+                        computed.append(rid)
+                    else:
+                        bad[rid] = res.error
+                        bar.write(f"skipped: {res.error}", file=sys.stderr)
+                    bar.update(1)
+
+                try:
+                    if scheduler is not None or workers >= 1:
+                        _execute_dask(todo, root, config, on_done, keys=keys, workers=max(workers, 1),
+                                      scheduler=scheduler)
+                    else:
+                        _execute_serial(todo, root, config, on_done)
+                finally:
+                    bar.close()
+            rows = [r.row for r in results.values() if r.row["Configuration ID"] >= 0]
+            unnumbered = [rid for rid, r in results.items() if r.row["Configuration ID"] < 0]
+            if unnumbered:
+                log(f"{len(unnumbered)} recording(s) have no numeric id (CCM 2020 names), so no Configuration ID: "
+                    f"left out of the CSV, in the report ({', '.join(unnumbered[:3])}{', ...' if len(unnumbered) > 3 else ''})")
+            if not rows:
+                raise PipelineError(f"{root}: no recording could be estimated")
+            write_submission(out, rows)
+    except OSError as e:  # a read-only folder, a full disk: nothing half-written, the reason named
+        where = e.filename or out
+        raise PipelineError(f"{where}: cannot write ({e.strerror or e})") from e
+    return PipelineReport(out, len(listing.recordings) + len(listing.errors), computed, cached, bad, corrupt,
+                          time.perf_counter() - t0, results)
+
+
+def write_report(path: str | Path, report: PipelineReport) -> Path:
+    """The run's per-recording statuses and timings as JSON (atomically)."""
+    path = Path(path)
+    doc = {"out": str(report.out), "n": report.n, "computed": report.computed, "cached": report.cached,
+           "bad": report.bad, "corrupt": report.corrupt, "seconds": report.seconds,
+           "recordings": {k: v.to_json() for k, v in sorted(report.results.items())}}
+    return write_atomic(path, lambda tmp: tmp.write_text(json.dumps(doc, indent=1, default=str)))

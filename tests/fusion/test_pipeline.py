@@ -1,0 +1,241 @@
+"""``fillmass estimate``: the submission CSV, the cache (re-run, corrupt entry, SIGKILL), the
+lock, bad recordings, and Dask runs (2 local workers; a worker killed mid-task)."""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusion.cli import main
+from fusion.scores import SUBMISSION_COLUMNS, read_submission
+
+REPO = Path(__file__).resolve().parents[2]
+N = 6
+
+
+@pytest.fixture(scope="session")
+def audio_model() -> Path:
+    """The shipped audio model (FILLMASS_TEST_AUDIO_MODEL overrides it, for a model folder
+    being converted)."""
+    return Path(os.environ.get("FILLMASS_TEST_AUDIO_MODEL", REPO / "assets" / "audio_model"))
+
+
+@pytest.fixture(scope="session")
+def tiny_set(tmp_path_factory) -> Path:
+    """Six small synthetic recordings (quarter resolution, 2 frames, 2-3 s of sound)."""
+    from fusion.synth import SynthConfig, synthesize_recordings
+
+    root = tmp_path_factory.mktemp("pipeline") / "set"
+    synthesize_recordings(root, SynthConfig(n=N, seed=11, scale=0.25, n_frames=2, audio_duration=(2.0, 3.0)),
+                          progress=False, workers=1)
+    return root
+
+
+def _estimate(root, out, model, *extra) -> int:
+    return main(["estimate", str(root), "--out", str(out), "--audio-model", str(model), "--no-progress", *extra])
+
+
+def _report(out: Path) -> dict:
+    return json.loads(out.with_name(out.stem + ".report.json").read_text())
+
+
+def _rows_without_time(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    t = rows[0].index("Execution time")
+    return [r[:t] + r[t + 1:] for r in rows]
+
+
+@pytest.fixture(scope="session")
+def clean_run(tiny_set, audio_model, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("clean") / "submission.csv"
+    assert _estimate(tiny_set, out, audio_model) == 0
+    return out
+
+
+def test_estimate_writes_the_official_submission(clean_run, tiny_set):
+    with open(clean_run, newline="") as f:
+        header = next(csv.reader(f))
+    assert tuple(header) == SUBMISSION_COLUMNS
+    rows = read_submission(clean_run)  # every range and code checked
+    assert sorted(rows, key=int) == [str(i) for i in range(N)]
+    rep = _report(clean_run)
+    assert sorted(rep["computed"]) == [f"{i:06d}" for i in range(N)] and not rep["bad"]
+    for rid, r in rep["recordings"].items():
+        row = rows[str(int(rid))]
+        assert row["Filling type"] in (0, 1, 2, 3) and row["Filling level"] in (0, 1, 2)
+        assert sum(row[c] for c in ("None", "Pasta", "Rice", "Water")) == pytest.approx(1, abs=2e-4)
+        assert row["Execution time"] > 0
+        assert row["Container mass"] == -1 and r["tasks"]["container mass"]["status"] == "failed"
+        cap = r["tasks"]["capacity"]
+        if cap["status"] == "ok":
+            assert row["Container capacity"] >= 0 and row["Filling mass"] >= 0  # (0.000 mL: a degenerate fit)
+        else:  # never a prior: -1 and the reason
+            assert row["Container capacity"] == -1 and row["Filling mass"] == -1 and cap["reason"]
+
+
+def test_rerun_redoes_nothing_and_a_corrupt_entry_is_recomputed(clean_run, tiny_set, audio_model, tmp_path):
+    out = tmp_path / "s.csv"
+    shutil.copytree(clean_run.with_name(clean_run.name + ".cache"), tmp_path / "s.csv.cache")
+    assert _estimate(tiny_set, out, audio_model) == 0
+    rep = _report(out)
+    assert rep["computed"] == [] and len(rep["cached"]) == N
+    assert out.read_bytes() == clean_run.read_bytes()  # cached rows keep their times
+    entry = tmp_path / "s.csv.cache" / "000002.json"
+    doc = json.loads(entry.read_text())
+    doc["result"]["row"]["Filling type"] = 2 if doc["result"]["row"]["Filling type"] != 2 else 1  # tampered
+    entry.write_text(json.dumps(doc))
+    (tmp_path / "s.csv.cache" / "000004.json").write_text('{"format": "fillmass-pipe')  # truncated
+    assert _estimate(tiny_set, out, audio_model) == 0
+    rep = _report(out)
+    assert sorted(rep["computed"]) == ["000002", "000004"] and sorted(rep["corrupt"]) == ["000002", "000004"]
+    assert _rows_without_time(out) == _rows_without_time(clean_run)
+
+
+def test_a_second_run_on_the_same_output_is_refused(tiny_set, audio_model, tmp_path, capsys):
+    from fusion.pipeline import _OutputLock
+
+    out = tmp_path / "s.csv"
+    with _OutputLock(out):
+        assert _estimate(tiny_set, out, audio_model) == 2
+    assert "another `fillmass estimate`" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_bad_recordings_are_reported_and_never_reuse_another_recordings_data(tiny_set, audio_model, tmp_path,
+                                                                             clean_run, capsys):
+    root = tmp_path / "set"
+    shutil.copytree(tiny_set, root, ignore=shutil.ignore_patterns("_gt"))
+    (root / "audio/000001.wav").write_bytes(b"RIFF\x00\x00garbage")
+    (root / "view1/calib/000003.pickle").write_bytes(b"not a pickle")
+    out = tmp_path / "s.csv"
+    assert _estimate(root, out, audio_model) == 0
+    err = capsys.readouterr().err
+    assert "000003" in err and "000003.pickle" in err
+    rows, ref = read_submission(out), read_submission(clean_run)
+    assert sorted(rows, key=int) == [str(i) for i in range(N)]
+    assert all(v == -1 for c, v in rows["3"].items() if c != "Configuration ID")  # unreadable: all -1
+    for c in ("None", "Pasta", "Rice", "Water", "Filling type", "Empty", "Half-full", "Full", "Filling level"):
+        assert rows["1"][c] == -1, c  # its sound is broken: no type, level, not recording 0's
+    assert "000001.wav" in _report(out)["recordings"]["000001"]["tasks"]["audio"]["reason"]
+    for i in ("0", "2", "4", "5"):
+        assert {c: v for c, v in rows[i].items() if c != "Execution time"} == \
+            {c: v for c, v in ref[i].items() if c != "Execution time"}
+
+
+def test_sigkill_at_several_points_then_rerun_finishes_only_the_rest(tiny_set, audio_model, clean_run, tmp_path):
+    """Kill -9 during start-up, after the first and after the third cached recording; each
+    restart keeps what was cached and the last one computes only the rest."""
+    out = tmp_path / "s.csv"
+    cache = tmp_path / "s.csv.cache"
+    cmd = [sys.executable, "-m", "fusion.cli", "estimate", str(tiny_set), "--out", str(out),
+           "--audio-model", str(audio_model), "--no-progress"]
+    done: list[str] = []
+    for point in ("start-up", 1, 3):
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        if point == "start-up":
+            time.sleep(0.3)
+        else:
+            while len(list(cache.glob("*.json"))) < point:
+                assert proc.poll() is None, f"the run ended before {point} recording(s) were cached"
+                assert time.monotonic() < deadline
+                time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        now = sorted(p.stem for p in cache.glob("*.json"))
+        assert set(done) <= set(now) and len(now) < N, f"kill at {point}: {len(now)} of {N} cached"
+        done = now
+        assert not out.exists()  # the CSV is written once, at the end
+    assert len(done) >= 3
+    assert _estimate(tiny_set, out, audio_model) == 0
+    rep = _report(out)
+    assert sorted(rep["cached"]) == done and rep["corrupt"] == []
+    assert sorted(rep["computed"]) == sorted(set(f"{i:06d}" for i in range(N)) - set(done))
+    assert _rows_without_time(out) == _rows_without_time(clean_run)
+    assert not list(cache.glob(".*.tmp")) and not list(tmp_path.glob(".s.csv.*.tmp"))
+
+
+def test_two_local_dask_workers_give_the_serial_csv(tiny_set, audio_model, clean_run, tmp_path):
+    out = tmp_path / "s.csv"
+    assert _estimate(tiny_set, out, audio_model, "--workers", "2") == 0
+    assert len(_report(out)["computed"]) == N
+    assert _rows_without_time(out) == _rows_without_time(clean_run)
+
+
+def test_a_worker_killed_mid_task_is_retried_and_the_run_completes(tiny_set, audio_model, clean_run, tmp_path):
+    """An existing cluster (--scheduler, 127.0.0.1): the test kills the worker process running a
+    recording; the nanny restarts it, the scheduler reschedules the recording."""
+    import threading
+
+    from distributed import Client, LocalCluster
+
+    from fusion.pipeline import PipelineConfig, run_pipeline
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        out = tmp_path / "s.csv"
+        box = {}
+        t = threading.Thread(target=lambda: box.setdefault("rep", run_pipeline(
+            tiny_set, out, PipelineConfig(audio_model=audio_model), scheduler=cluster.scheduler_address,
+            progress=False, log=lambda s: None)))
+        t.start()
+        killed = None
+        deadline = time.monotonic() + 120
+        while killed is None and time.monotonic() < deadline and t.is_alive():
+            for addr, keys in client.processing().items():
+                if any(str(k).startswith("fillmass-") for k in keys):
+                    pid = client.run(os.getpid, workers=[addr])[addr]
+                    os.kill(pid, signal.SIGKILL)
+                    killed = (addr, keys)
+                    break
+            time.sleep(0.02)
+        t.join(timeout=300)
+        assert killed is not None, "no task was seen running"
+        rep = box["rep"]
+    assert not rep.bad and len(rep.computed) == N
+    assert _rows_without_time(out) == _rows_without_time(clean_run)
+
+
+def test_estimate_refuses_a_bad_scheduler_address_and_root(tiny_set, audio_model, tmp_path, capsys):
+    assert _estimate(tiny_set, tmp_path / "s.csv", audio_model, "--scheduler", "127.0.0.1:8786") == 2
+    assert "tcp://HOST:PORT" in capsys.readouterr().err
+    assert _estimate(tmp_path / "missing", tmp_path / "s.csv", audio_model) == 2
+    assert "missing" in capsys.readouterr().err
+    (tmp_path / "a_file").write_text("")
+    assert _estimate(tiny_set, tmp_path / "a_file" / "s.csv", audio_model) == 2  # unwritable output
+    assert "cannot write" in capsys.readouterr().err
+
+
+def test_mass_of_a_recording_follows_its_capacity_and_audio():
+    """The row's mass is capacity x fraction x density of the decided (or expected) classes,
+    in grams, from a capacity in m^3."""
+    from fusion.pipeline import _row
+    from fusion.mass import filling_mass
+
+    audio = {"type_proba": [0.0, 0.1, 0.2, 0.7], "level_proba": [0.0, 0.3, 0.7], "filling_type": 3,
+             "filling_level": 2}
+    cap = {"capacity": 5e-4, "width_top": 0.08, "width_bottom": -1.0, "height": 0.12}
+    row = _row("000007", cap, audio, filling_mass(5e-4, 2, 3))
+    assert row["Configuration ID"] == 7 and row["Container capacity"] == pytest.approx(500.0)
+    assert row["Filling mass"] == pytest.approx(450.0) and row["Water"] == 0.7 and row["Full"] == 0.7
+    assert row["Width at the top"] == pytest.approx(80.0) and row["Width at the bottom"] == -1
+    assert np.isclose(row["Height"], 120.0)
+
+
+def test_demo_runs_the_whole_pipeline_and_names_its_folder(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "recording 000002 (container 102)" in text and "capacity auto" in text and "(annotated 865 mL)" in text
+    assert "s8" in text and f"fillmass view" in text and str(out) in text
+    assert read_submission(out / "submission.csv").keys() == {"0", "1", "2"}
+    assert (out / "report.md").is_file() and (out / "scores.json").is_file()
