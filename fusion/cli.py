@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -11,6 +12,10 @@ import tyro
 
 from .audio_commands import AudioEval, AudioPredict, AudioTrain
 from .ccm import STREAMS, Recording, RecordingError, list_recordings
+from .export_command import Export
+from .estimate import Estimate, Score
+from .viewer import View
+from .fuse_command import Fuse
 
 __all__ = ["Info", "Synth", "Demo", "main", "describe_recording"]
 
@@ -121,6 +126,9 @@ class Demo:
     """Sample CCM root."""
     model: Path = ASSETS / "audio_model"
     """Audio model folder."""
+    out: Path = Path(tempfile.gettempdir()) / "fillmass-demo"
+    """Folder for the submission CSV, the comparison report, the scores and the fitted meshes
+    (its cache makes a second demo instant)."""
 
     def run(self) -> int:
         import csv
@@ -156,7 +164,9 @@ class Demo:
                   f"{FILLING_LEVELS[l_est] + ' (' + FILLING_LEVELS[l_gt] + ')':<24}")
         print(f"{hits} of {2 * len(predictions)} labels right on this {len(predictions)}-recording sample "
               "(too few to measure accuracy: see the README's benchmark tables)")
-        return 0
+        from .estimate import run_demo
+
+        return run_demo(self.root, self.out, model=self.model)
 
 
 @dataclass(frozen=True)
@@ -185,6 +195,11 @@ class Synth:
     """RGB and IR as mp4 (as CCM) or lossless PNG folders."""
     audio_duration: tuple[float, float] | None = None
     """Range of clip durations in seconds (default: the synthesiser's own, ~5-20 s)."""
+    sensor: Literal["realistic", "ideal"] = "realistic"
+    """Sensor model: fitted to the real CCM frames, or the clean one (for exact answers)."""
+    calibration: Literal["realistic", "exact"] = "realistic"
+    """Calibration world a few cm below and a few degrees off the table, and per-view extrinsic
+    errors (recorded in _gt/), or the table at z = 0 and exact extrinsics."""
     workers: int = 2
     """Recordings made side by side in this many processes (the files do not depend on it)."""
 
@@ -221,6 +236,11 @@ Command = Union[
     Annotated[Synth, tyro.conf.subcommand("synth")],
     Annotated[AudioCommands, tyro.conf.subcommand("audio")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
+    Annotated[Export, tyro.conf.subcommand("export")],
+    Annotated[Estimate, tyro.conf.subcommand("estimate")],
+    Annotated[Score, tyro.conf.subcommand("score")],
+    Annotated[View, tyro.conf.subcommand("view")],
+    Annotated[Fuse, tyro.conf.subcommand("fuse")],
 ]
 
 

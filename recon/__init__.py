@@ -1,61 +1,53 @@
-"""Geometry from views: containers, scenes, synthetic rendering, clouds, masks, primitive fits."""
+"""Geometry from views: clouds, masks, primitives, fits, LoDE, capacity, meshes and export.
 
-from .synthetic.containers import (
-    CCM_CONTAINERS,
-    BoxContainer,
-    Container,
-    ContainerKind,
-    RoundContainer,
-    ccm_container,
-    frustum_volume,
-    polygon_area_factor,
-    random_container,
+The forward model (parametric containers, scenes, rendering, sensor noise) is
+:mod:`recon.synthetic`; importing :mod:`recon` does not load it."""
+
+from .capacity import (
+    DEFAULT_WALLS,
+    ESTIMATORS,
+    CapacityEstimate,
+    CapacityObservation,
+    FrameObservation,
+    estimate_capacity,
 )
-from .synthetic.render import RenderedFrame, ViewRenderer, iter_recording, render_recording, render_view
-from .synthetic.scene import (
-    D435_IMAGER_OFFSETS,
-    FILLING_SURFACES,
-    FillingType,
-    Scene,
-    SceneObject,
-    Surface,
-    pose_matrix,
-    random_rig,
-    random_scene,
-    rig_for_scene,
-    worn_view,
-)
-from .synthetic.sensor import NoisePool, SensorConfig, align_depth, depth_from_range, depth_noise_std
+from .fit_points import PointFit, fit_box_points, fit_revolution_points, fit_round_points
+from .fit_silhouettes import SilhouetteFit, fit_silhouettes, revolution_profile
+from .lode import LodeConfig, LodeResult, lode
+from .primitives import Box, Cylinder, Frustum, Primitive, Revolution, pose_from_axis, render_silhouette
+from .clouds import ContainerPoints, Plane, ViewCloud, ViewFrame, fit_table_plane, view_cloud
+from .masks import MaskResult, segment_container
 
 __all__ = [
-    "CCM_CONTAINERS",
-    "D435_IMAGER_OFFSETS",
-    "FILLING_SURFACES",
-    "BoxContainer",
-    "Container",
-    "ContainerKind",
-    "FillingType",
-    "NoisePool",
-    "RenderedFrame",
-    "RoundContainer",
-    "Scene",
-    "SceneObject",
-    "SensorConfig",
-    "Surface",
-    "ViewRenderer",
-    "ccm_container",
-    "align_depth",
-    "depth_from_range",
-    "depth_noise_std",
-    "frustum_volume",
-    "iter_recording",
-    "polygon_area_factor",
-    "pose_matrix",
-    "random_container",
-    "random_rig",
-    "random_scene",
-    "render_recording",
-    "render_view",
-    "rig_for_scene",
-    "worn_view",
+    "ContainerPoints",
+    "MaskResult",
+    "Plane",
+    "ViewCloud",
+    "ViewFrame",
+    "fit_table_plane",
+    "segment_container",
+    "view_cloud",
+    "DEFAULT_WALLS",
+    "ESTIMATORS",
+    "Box",
+    "CapacityEstimate",
+    "CapacityObservation",
+    "Cylinder",
+    "FrameObservation",
+    "Frustum",
+    "LodeConfig",
+    "LodeResult",
+    "PointFit",
+    "Primitive",
+    "Revolution",
+    "SilhouetteFit",
+    "estimate_capacity",
+    "fit_box_points",
+    "fit_revolution_points",
+    "fit_round_points",
+    "fit_silhouettes",
+    "lode",
+    "pose_from_axis",
+    "render_silhouette",
+    "revolution_profile",
 ]
