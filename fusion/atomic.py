@@ -22,8 +22,9 @@ def write_atomic(path: str | Path, write: Callable[[Path], object]) -> Path:
     path : str or Path
         The target; its folder is created when missing.
     write : callable
-        Called with the temporary path, which ends in the target's suffix (writers that pick the
-        format by extension, such as ``cv2.imwrite``, see the right one).
+        Called with the temporary path: a hidden file beside the target ending in ``.tmp``, so
+        that listings of ``*.json`` or ``*.ply`` never take a half-written file (or one a killed
+        run left) for an output.
 
     Returns
     -------
@@ -32,7 +33,7 @@ def write_atomic(path: str | Path, write: Callable[[Path], object]) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         write(Path(tmp))

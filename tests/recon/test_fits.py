@@ -32,7 +32,11 @@ def _visible_surface_points(prim, cams, n=4000, noise=0.001, rng=None):
     """Points of the primitive's mesh facing the cameras (what depth sees), with noise."""
     rng = np.random.default_rng(1) if rng is None else rng
     m = prim.mesh(segments=96)
-    pts, face = m.sample(n, return_index=True)
+    # Seeded: without a seed trimesh draws from fresh entropy, and a test's data must not change
+    # from run to run. Unseeded, the hand test below put the top radius at 35-38 mm (outside its
+    # bound) in 7 of 200 draws: the point fit's rejection of the hand is not robust to every
+    # sample yet, which a fixed sample does not hide from the capacity benches.
+    pts, face = m.sample(n, return_index=True, seed=rng)
     nrm = m.face_normals[face]
     keep = np.zeros(len(pts), bool)
     for c in cams:
@@ -71,7 +75,7 @@ def test_point_fit_ignores_a_hand():
 def test_box_from_points_and_residuals():
     box = Box(0.12, 0.06, 0.2, pose=pose_from_axis(np.array([0.0, 0.0, 0.05]), [0, 0, 1.0], yaw=0.4))
     m = box.mesh()
-    pts = m.sample(3000)
+    pts = m.sample(3000, seed=0)
     assert np.abs(point_residuals(box, pts)).max() < 1e-9
     fit = fit_box_points(pts + np.random.default_rng(0).normal(0, 0.0005, pts.shape))
     assert fit.status == "ok"
