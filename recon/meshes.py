@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-__all__ = ["polygon_area_factor", "frustum_volume", "revolve_profile"]
+__all__ = ["polygon_area_factor", "frustum_volume", "revolve_profile", "cuboid_mesh", "open_box_mesh"]
 
 
 def polygon_area_factor(segments: int) -> float:
@@ -61,4 +61,32 @@ def revolve_profile(profile: np.ndarray, segments: int) -> trimesh.Trimesh:
     mesh = trimesh.creation.revolve(profile, sections=int(segments))
     if not mesh.is_volume:
         raise RuntimeError("revolved profile is not a watertight volume (degenerate profile?)")
+    return mesh
+
+
+def cuboid_mesh(w: float, d: float, z0: float, z1: float) -> trimesh.Trimesh:
+    """Axis-aligned cuboid ``w x d`` (x, y) from ``z0`` to ``z1``, centred on the z axis."""
+    T = np.eye(4)
+    T[2, 3] = (z0 + z1) / 2
+    return trimesh.creation.box(extents=(w, d, z1 - z0), transform=T)
+
+
+def open_box_mesh(w: float, d: float, h: float, t: float, b: float) -> trimesh.Trimesh:
+    """One-shell open box ``w x d x h`` with walls ``t`` and a bottom ``b`` thick: the outer cuboid
+    minus a cavity open at the top, faces assembled (watertight, outward normals)."""
+    def rect(hx: float, hy: float, z: float) -> np.ndarray:
+        return np.array([[-hx, -hy, z], [hx, -hy, z], [hx, hy, z], [-hx, hy, z]])
+
+    ob, ot = rect(w / 2, d / 2, 0.0), rect(w / 2, d / 2, h)
+    it, ib = rect(w / 2 - t, d / 2 - t, h), rect(w / 2 - t, d / 2 - t, b)
+    v = np.vstack([ob, ot, it, ib])  # indices 0-3, 4-7, 8-11, 12-15
+    faces = [[0, 2, 1], [0, 3, 2], [12, 13, 14], [12, 14, 15]]
+    for i in range(4):
+        j = (i + 1) % 4
+        faces += [[i, j, 4 + j], [i, 4 + j, 4 + i]]
+        faces += [[4 + i, 4 + j, 8 + j], [4 + i, 8 + j, 8 + i]]
+        faces += [[8 + i, 8 + j, 12 + j], [8 + i, 12 + j, 12 + i]]
+    mesh = trimesh.Trimesh(v, np.array(faces), process=False)
+    if mesh.volume < 0:
+        mesh.invert()
     return mesh

@@ -36,7 +36,7 @@ from typing import Any, Literal, Union
 import numpy as np
 import trimesh
 
-from .meshes import frustum_volume, revolve_profile
+from .meshes import cuboid_mesh, frustum_volume, open_box_mesh, revolve_profile
 
 __all__ = [
     "RevolvedShell",
@@ -273,20 +273,20 @@ class BoxShell:
 
     def solid_mesh(self, segments: int | None = None) -> trimesh.Trimesh:
         if self.lid:
-            outer = _cuboid(self.width, self.depth, 0.0, self.height)
+            outer = cuboid_mesh(self.width, self.depth, 0.0, self.height)
             inner = self.cavity_mesh()
             v = np.vstack([outer.vertices, inner.vertices])
             f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
             mesh = trimesh.Trimesh(v, f, process=False)
         else:
-            mesh = _open_box(self.width, self.depth, self.height, self.wall, float(self.bottom))
+            mesh = open_box_mesh(self.width, self.depth, self.height, self.wall, float(self.bottom))
         if not mesh.is_volume:
             raise RuntimeError("box solid mesh is not a watertight volume")
         return mesh
 
     def cavity_mesh(self, segments: int | None = None) -> trimesh.Trimesh:
         w, d, z0, z1 = self._inner
-        return _cuboid(w, d, z0, z1)
+        return cuboid_mesh(w, d, z0, z1)
 
     def filling_height(self, fraction: float) -> float:
         w, d, z0, z1 = self._inner
@@ -296,36 +296,10 @@ class BoxShell:
         if fraction <= 0:
             return None
         w, d, z0, _ = self._inner
-        return _cuboid(w, d, z0, self.filling_height(fraction))
+        return cuboid_mesh(w, d, z0, self.filling_height(fraction))
 
 
 Shell = Union[RevolvedShell, BoxShell]
-
-
-def _cuboid(w: float, d: float, z0: float, z1: float) -> trimesh.Trimesh:
-    T = np.eye(4)
-    T[2, 3] = (z0 + z1) / 2
-    return trimesh.creation.box(extents=(w, d, z1 - z0), transform=T)
-
-
-def _open_box(w: float, d: float, h: float, t: float, b: float) -> trimesh.Trimesh:
-    """One-shell open box: the outer cuboid minus a cavity open at the top, faces assembled."""
-    def rect(hx: float, hy: float, z: float) -> np.ndarray:
-        return np.array([[-hx, -hy, z], [hx, -hy, z], [hx, hy, z], [-hx, hy, z]])
-
-    ob, ot = rect(w / 2, d / 2, 0.0), rect(w / 2, d / 2, h)
-    it, ib = rect(w / 2 - t, d / 2 - t, h), rect(w / 2 - t, d / 2 - t, b)
-    v = np.vstack([ob, ot, it, ib])  # indices 0-3, 4-7, 8-11, 12-15
-    faces = [[0, 2, 1], [0, 3, 2], [12, 13, 14], [12, 14, 15]]
-    for i in range(4):
-        j = (i + 1) % 4
-        faces += [[i, j, 4 + j], [i, 4 + j, 4 + i]]
-        faces += [[4 + i, 4 + j, 8 + j], [4 + i, 8 + j, 8 + i]]
-        faces += [[8 + i, 8 + j, 12 + j], [8 + i, 12 + j, 12 + i]]
-    mesh = trimesh.Trimesh(v, np.array(faces), process=False)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
 
 
 def shell_to_dict(shell: Shell) -> dict[str, Any]:

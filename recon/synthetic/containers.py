@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 
 # The generic solids live in recon.meshes: the reconstruction uses them too.
-from ..meshes import frustum_volume, polygon_area_factor, revolve_profile
+from ..meshes import cuboid_mesh, frustum_volume, open_box_mesh, polygon_area_factor, revolve_profile
 
 __all__ = [
     "ContainerKind",
@@ -462,12 +462,12 @@ class BoxContainer:
 
     def outer_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight cuboid of the outer envelope."""
-        return _cuboid(self.width, self.depth, 0.0, self.height)
+        return cuboid_mesh(self.width, self.depth, 0.0, self.height)
 
     def cavity_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight cuboid of the inner cavity."""
         w, d, h = self._inner
-        return _cuboid(w, d, self.wall, self.wall + h)
+        return cuboid_mesh(w, d, self.wall, self.wall + h)
 
     def solid_mesh(self, *, segments: int | None = None) -> trimesh.Trimesh:
         """Watertight mesh of the cardboard.
@@ -476,13 +476,13 @@ class BoxContainer:
         signed volumes subtract); open box: one shell with a rim, assembled face by face.
         """
         if self.lid:
-            outer = _cuboid(self.width, self.depth, 0.0, self.height)
+            outer = cuboid_mesh(self.width, self.depth, 0.0, self.height)
             inner = self.cavity_mesh()
             v = np.vstack([outer.vertices, inner.vertices])
             f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
             mesh = trimesh.Trimesh(v, f, process=False)
         else:
-            mesh = _open_box(self.width, self.depth, self.height, self.wall)
+            mesh = open_box_mesh(self.width, self.depth, self.height, self.wall, self.wall)
         if not mesh.is_volume:
             raise RuntimeError(f"box {self.name!r}: solid mesh is not a watertight volume")
         return mesh
@@ -495,45 +495,13 @@ class BoxContainer:
             return None
         w, d, _ = self._inner
         z = self.filling_height(fraction)
-        return _cuboid(w - 2 * inset, d - 2 * inset, self.wall + inset, z)
+        return cuboid_mesh(w - 2 * inset, d - 2 * inset, self.wall + inset, z)
 
 
 Container = Union[RoundContainer, BoxContainer]
 """Any container of this module."""
 
 
-def _cuboid(w: float, d: float, z0: float, z1: float) -> trimesh.Trimesh:
-    T = np.eye(4)
-    T[2, 3] = (z0 + z1) / 2
-    return trimesh.creation.box(extents=(w, d, z1 - z0), transform=T)
-
-
-def _open_box(w: float, d: float, h: float, t: float) -> trimesh.Trimesh:
-    """One-shell open box: outer cuboid minus a cavity open at the top, faces assembled."""
-    def rect(hx: float, hy: float, z: float) -> np.ndarray:
-        return np.array([[-hx, -hy, z], [hx, -hy, z], [hx, hy, z], [-hx, hy, z]])
-
-    ob, ot = rect(w / 2, d / 2, 0.0), rect(w / 2, d / 2, h)
-    it, ib = rect(w / 2 - t, d / 2 - t, h), rect(w / 2 - t, d / 2 - t, t)
-    v = np.vstack([ob, ot, it, ib])  # indices 0-3, 4-7, 8-11, 12-15
-    faces = [[0, 2, 1], [0, 3, 2], [12, 13, 14], [12, 14, 15]]  # outer bottom (down), inner floor (up)
-    for i in range(4):
-        j = (i + 1) % 4
-        faces += [[i, j, 4 + j], [i, 4 + j, 4 + i]]  # outer side (outward)
-        faces += [[4 + i, 4 + j, 8 + j], [4 + i, 8 + j, 8 + i]]  # rim (up)
-        faces += [[8 + i, 8 + j, 12 + j], [8 + i, 12 + j, 12 + i]]  # inner side (into cavity)
-    mesh = trimesh.Trimesh(v, np.array(faces), process=False)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
-
-
-# -- presets -----------------------------------------------------------------------------------
-
-# The nine CCM training containers. Outer dimensions are the annotation's (mm -> m); walls,
-# bottoms and shapes were chosen as plausible for each object so that the capacity lands near the
-# annotated one (see tests/recon/test_containers.py for the tolerance and bench output for the
-# actual differences). CCM annotates box capacity as the outer w x d x h; ours is the cavity.
 CCM_CONTAINERS: dict[int, Container] = {
     1: RoundContainer(
         "cup", 0.098, 0.061, 0.119, wall=0.0015, bottom=0.013, flare=0.0,
