@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-__all__ = ["polygon_area_factor", "frustum_volume", "revolve_profile", "cuboid_mesh", "open_box_mesh"]
+__all__ = ["polygon_area_factor", "frustum_volume", "revolve_profile", "cuboid_mesh", "open_box_mesh", "hollow_mesh"]
 
 
 def polygon_area_factor(segments: int) -> float:
@@ -90,3 +90,11 @@ def open_box_mesh(w: float, d: float, h: float, t: float, b: float) -> trimesh.T
     if mesh.volume < 0:
         mesh.invert()
     return mesh
+
+
+def hollow_mesh(outer: trimesh.Trimesh, inner: trimesh.Trimesh) -> trimesh.Trimesh:
+    """A closed solid with a closed cavity: ``outer`` plus ``inner`` with its faces turned
+    inward, two shells whose signed volumes subtract (a lidded box: its cardboard)."""
+    v = np.vstack([outer.vertices, inner.vertices])
+    f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
+    return trimesh.Trimesh(v, f, process=False)

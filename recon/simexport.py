@@ -36,7 +36,7 @@ from typing import Any, Literal, Union
 import numpy as np
 import trimesh
 
-from .meshes import cuboid_mesh, frustum_volume, open_box_mesh, revolve_profile
+from .meshes import cuboid_mesh, hollow_mesh, frustum_volume, open_box_mesh, revolve_profile
 
 __all__ = [
     "RevolvedShell",
@@ -273,11 +273,7 @@ class BoxShell:
 
     def solid_mesh(self, segments: int | None = None) -> trimesh.Trimesh:
         if self.lid:
-            outer = cuboid_mesh(self.width, self.depth, 0.0, self.height)
-            inner = self.cavity_mesh()
-            v = np.vstack([outer.vertices, inner.vertices])
-            f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
-            mesh = trimesh.Trimesh(v, f, process=False)
+            mesh = hollow_mesh(cuboid_mesh(self.width, self.depth, 0.0, self.height), self.cavity_mesh())
         else:
             mesh = open_box_mesh(self.width, self.depth, self.height, self.wall, float(self.bottom))
         if not mesh.is_volume:

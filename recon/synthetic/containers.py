@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 
 # The generic solids live in recon.meshes: the reconstruction uses them too.
-from ..meshes import cuboid_mesh, frustum_volume, open_box_mesh, polygon_area_factor, revolve_profile
+from ..meshes import cuboid_mesh, hollow_mesh, frustum_volume, open_box_mesh, polygon_area_factor, revolve_profile
 
 __all__ = [
     "ContainerKind",
@@ -476,11 +476,7 @@ class BoxContainer:
         signed volumes subtract); open box: one shell with a rim, assembled face by face.
         """
         if self.lid:
-            outer = cuboid_mesh(self.width, self.depth, 0.0, self.height)
-            inner = self.cavity_mesh()
-            v = np.vstack([outer.vertices, inner.vertices])
-            f = np.vstack([outer.faces, inner.faces[:, ::-1] + len(outer.vertices)])
-            mesh = trimesh.Trimesh(v, f, process=False)
+            mesh = hollow_mesh(cuboid_mesh(self.width, self.depth, 0.0, self.height), self.cavity_mesh())
         else:
             mesh = open_box_mesh(self.width, self.depth, self.height, self.wall, self.wall)
         if not mesh.is_volume:
