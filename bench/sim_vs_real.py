@@ -18,10 +18,12 @@ Definitions (``depth`` in metres, NaN where invalid, on the rgb grid):
   its tilt the angle of its normal to z. Nothing assumes the table at z = 0.
 - residual std / MAD: signed distances to the plane of the table pixels (within 3 cm) seen at
   1.3-1.5 m; MAD is 1.4826 times the median absolute deviation (a std for Gaussian noise).
-  High-pass: the same after subtracting each pixel's 9 x 9 local mean of the residuals.
+  High-pass: the same after subtracting each pixel's 9 x 9 local mean of the residuals, at the
+  pixels whose whole 9 x 9 window is on the table (pixel noise, not the edges' ramps).
 - holes: connected components of invalid pixels inside the table's region (its inlier mask,
   closed and eroded by 5 px) that do not reach within 4 px of a depth edge (see below: those
-  are occluders' shadows and edge bands), per megapixel of that region, and their median area.
+  are occluders' shadows and edge bands), per megapixel of that region, and their median area
+  (over the frames that have holes).
 - mixed pixels: among valid pixels whose 5 x 5 window of valid depths spans > 10 cm, the share
   more than 3 cm from both the window's nearest and farthest depth (a ramp, not a step).
 - invalid near edges: depth edges are valid pixels whose 3 x 3 valid depths span > 10 cm; the
@@ -164,7 +166,13 @@ def frame_stats(rgb: np.ndarray, ir: np.ndarray, depth: np.ndarray, cam, rng) ->
             r = res[near]
             s["residual_std_mm"] = 1000 * float(np.std(r))
             s["residual_mad_mm"] = 1000 * _mad(r)
-            hp = (res - _local_mean(res, inl, 9))[near]
+            # Pixel noise: only where the whole 9 x 9 window is on the table. Within 4 px of the
+            # table region's outline the window is partial and the pixel carries the edge's ramp
+            # (the mixed-pixel rows measure those), which made this row read the objects
+            # standing on the synthetic tables (1.3-1.5 m away, within 3 cm of the plane).
+            whole = cv2.erode(inl.astype(np.uint8), np.ones((9, 9), np.uint8),
+                              borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(bool)
+            hp = (res - _local_mean(res, inl, 9))[near & whole]
             hp = hp[np.isfinite(hp)]
             s["highpass_std_mm"] = 1000 * float(np.std(hp))
             s["highpass_mad_mm"] = 1000 * _mad(hp)
@@ -181,7 +189,8 @@ def frame_stats(rgb: np.ndarray, ir: np.ndarray, depth: np.ndarray, cam, rng) ->
             k, lab, st, _ = cv2.connectedComponentsWithStats(holes, connectivity=8)
             areas = st[1:, cv2.CC_STAT_AREA]
             s["holes_per_mpx"] = float(len(areas) / region.sum() * 1e6)
-            s["hole_median_px"] = float(np.median(areas)) if len(areas) else 0.0
+            if len(areas):  # a frame without holes has no hole size (not a size of 0)
+                s["hole_median_px"] = float(np.median(areas))
         # The person: in the box where subjects stand, above the table.
         filled = _filled(depth)
         fp = world_points(filled, cam)

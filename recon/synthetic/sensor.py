@@ -14,8 +14,9 @@ Depth (active stereo between ir1 and ir2, measured in the ir1 frame):
 - Invalid: closer than ``min_depth`` or beyond ``max_depth``, holes (``dropout`` starts one,
   ``hole_growth`` grows it), stereo occlusion (the point is hidden from ir2; decided by the
   renderer), depth seen through a transparent surface (with probability ``through_dropout``).
-- Depth edges: ramps of mixed pixels ``edge_ramp`` px wide with invalid runs
-  (``edge_ramp_invalid``), and no isolated (flying) pixels, as in the real CCM depth; the clean
+- Depth edges: ramps of mixed pixels ``edge_ramp`` px wide (optionally with invalid runs,
+  ``edge_ramp_invalid``), invalid where ir2 or the rgb imager cannot see, and no isolated
+  (flying) pixels, as in the real CCM depth; the clean
   sensor (:meth:`SensorConfig.ideal`) instead gives a pixel on the far side of an edge an
   in-between depth (``flying``) or none (``edge_invalid``).
 - Registration (``SensorConfig.depth_registration``): CCM's depth is aligned to the rgb imager,
@@ -74,16 +75,21 @@ class SensorConfig:
 
     baseline: float = 0.050
     """Stereo baseline between ir1 and ir2, m."""
-    subpixel: float = 0.018
-    """Standard deviation of the (white, per pixel) disparity error, pixels."""
+    subpixel: float = 0.028
+    """Standard deviation of the (white, per pixel) disparity error, pixels. Fitted to the id12
+    table's pixel noise where a 9 x 9 window lies wholly on it (0.97 mm high-pass std at
+    1.3-1.5 m; 0.018, fitted when the statistic also read the ramps at the table's outline,
+    gave 0.86)."""
     depth_unit: float = 0.001
     """Depth quantisation step, m (CCM: 1 mm)."""
     min_depth: float = 0.28
     """Closest valid depth, m (the D435's minimum range at 1280x720)."""
     max_depth: float = 10.0
     """Farthest valid depth, m."""
-    dropout: float = 0.00005
-    """Probability that a valid pixel starts a hole (reports no depth)."""
+    dropout: float = 0.0001
+    """Probability that a valid pixel starts a hole (reports no depth). Fitted to the holes of
+    the id12 table in the rgb-registered depth (32 per megapixel, 1 px), where many one-pixel
+    holes of ir1 are filled by a neighbouring ir1 pixel."""
     hole_growth: float = 0.02
     """Probability that each 4-neighbour of a hole's first pixel joins it."""
     edge_jump: float = 0.04
@@ -91,15 +97,21 @@ class SensorConfig:
     flying: float = 0.0
     """Probability that a pixel on the far side of a depth edge takes an in-between depth (an
     isolated flying pixel; the real D435 makes ramps instead: ``edge_ramp``)."""
-    edge_invalid: float = 0.05
-    """Probability that a pixel on the far side of a depth edge reports no depth."""
+    edge_invalid: float = 0.0
+    """Probability that a pixel on the far side of a depth edge reports no depth (the clean
+    sensor's model). The realistic sensor's edges lose depth where ir2 or the rgb imager cannot
+    see (stereo occlusion, the registration's shadow), which alone gives the invalid share near
+    the id12 depth edges; random pixels along steps smaller than 10 cm read as holes of the
+    table, which the real one hardly has."""
     edge_ramp: float = 4.0
     """Half-width r (px) of the ramp of mixed pixels across depth edges: each valid pixel
     within r of a surface more than ``edge_jump`` nearer or farther takes the mean disparity
     of the valid pixels of its (2 r + 1)^2 window, as the stereo matcher's window does (0:
     steps)."""
-    edge_ramp_invalid: float = 0.02
-    """Share of the ramp that reports no depth, in runs (4 px cells) along the edge."""
+    edge_ramp_invalid: float = 0.0
+    """Share of the ramp that reports no depth, in runs (4 px cells) along the edge (0: none;
+    in the synthetic frames of the id12 rig such runs, inside the ramp and apart from the edge,
+    are holes of 5-20 px that the real table does not show)."""
     lone_jump: float = 0.045
     """A valid pixel whose four neighbours all differ from it by more than this (m) reports no
     depth, before and after registration (the D435's filters: the real CCM depth has no flying
@@ -140,8 +152,9 @@ class SensorConfig:
     """Cell size (px) of the coarse noise, bilinearly interpolated."""
     rgb_vignetting: float = 0.75
     """Relative fall-off of the rgb image at its corners (quadratic in the radius)."""
-    ir_vignetting: float = 0.65
-    """The same for IR (the real CCM IR images are dark in the corners)."""
+    ir_vignetting: float = 0.8
+    """The same for IR (the real CCM IR images are dark in the corners: their 1st percentile
+    is 22 DN; 0.65 gave 31)."""
     exposure: float = 1.0
     """Scale of the rgb image's linear intensity before gamma."""
     ir_gain: float = 2.4

@@ -25,7 +25,9 @@ SAMPLE = REPO / "assets" / "sample"
 # for the sample regenerated as another CPU would (tests/fusion/another_cpu.py), with the
 # generator of 2bbe60f and with its sensor rework (fitted to CCM id12):
 #   depth 0.67 % / 0.14 % and 0.22 % / 0.06 %, rgb values 0.15 % / 0.03 % and 0.10 % / 0.01 %,
-#   ir1 0.08 % / 0.01 % and 0.11 % / 0.01 %, ir2 0.04 % / 0.002 % and 0.05 % / 0.01 %.
+#   ir1 0.08 % / 0.01 % and 0.11 % / 0.01 %, ir2 0.04 % / 0.002 % and 0.05 % / 0.01 %; with the
+#   sensor refit of issue 11 (no random invalid edge pixels, dropout 1e-4, subpixel 0.028): depth
+#   0.23 % / 0.03 % (99 lost, 78 gained), rgb 0.07 % / 0.007 %, ir1 0.10 % / 0.015 %, ir2 0.12 % / 0.013 %.
 # The AMD EPYC of issue 9 adds its own differences to the emulated ones when it runs that test,
 # hence the margin. A changed model changes far more (the same two generators): 5 % more
 # disparity noise 51 % / 32 % and 18 % / 10 % of the depth pixels, 5 % more rgb noise 46 % / 25 %

@@ -740,3 +740,48 @@ def test_ideal_sensor_is_the_clean_one():
     assert SensorConfig.ideal(subpixel=0.1).subpixel == 0.1
     with pytest.raises(ValueError, match="registration_offset"):
         SensorConfig(registration_offset=(2.0, 1.0))
+
+
+def _table_holes(depth_mm: np.ndarray) -> np.ndarray:
+    """Areas (px) of the connected invalid regions that keep more than 4 px from every depth
+    edge (valid pixels whose 3 x 3 valid depths span > 10 cm), as bench/sim_vs_real.py counts
+    a table's holes; the image border counts as an edge."""
+    z = depth_mm.astype(np.float32) / 1000
+    ok = depth_mm > 0
+    lo = cv2.erode(np.where(ok, z, 1e3).astype(np.float32), np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(np.where(ok, z, -1e3).astype(np.float32), np.ones((3, 3), np.uint8))
+    edges = ok & (hi - lo > 0.10)
+    edges[:5], edges[-5:], edges[:, :5], edges[:, -5:] = True, True, True, True
+    band = cv2.dilate(edges.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    k, lab, st, _ = cv2.connectedComponentsWithStats((~ok).astype(np.uint8), connectivity=8)
+    touch = set(np.unique(lab[band & (lab > 0)]).tolist())
+    return np.array([st[i, cv2.CC_STAT_AREA] for i in range(1, k) if i not in touch], int)
+
+
+def test_realistic_sensor_loses_depth_at_outlines_only_where_it_cannot_see(ccm_rig):
+    """The default sensor's invalid pixels at a box's outline are the shadows beside it (hidden
+    from ir2 or from the rgb imager), which touch the edge; away from edges it leaves rare holes
+    of about a pixel, as the real id12 table shows (32 per megapixel, 1 px). Random invalid
+    pixels along the ramps (``edge_ramp_invalid``, ``edge_invalid``) leave holes of several
+    pixels a few pixels away from the detected edge."""
+    view = centre_crops(ccm_rig["c1"], {"rgb": (640, 400), "ir1": (560, 360), "ir2": (560, 360)})
+    cam = view.camera("ir1")
+    box = ccm_container(8)
+    x = cam.R[0] * [1, 1, 0]
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross([0, 0, 1], x), [0, 0, 1]])
+    t = cam.center + 1.2 * cam.R[2] - [0, 0, box.height / 2]
+    scene = plane_scene(cam, 1.4, container_pose=pose_matrix(R, t))
+    areas = {}
+    for name, sensor in (("default", SensorConfig()),
+                         ("ramp runs", SensorConfig(edge_ramp_invalid=0.02, edge_invalid=0.05))):
+        r = ViewRenderer(scene, view, rng=np.random.default_rng(5), sensor=sensor)
+        areas[name] = np.concatenate([_table_holes(r.render(0).depth) for _ in range(3)])
+    # A 20 cm step: its ramp spreads it below 10 cm per 3 px, so no edge is detected and the
+    # shadows beside the box (> 100 px, in every frame) count too; the ramp runs are the holes
+    # of a few pixels.
+    d, runs = areas["default"], areas["ramp runs"]
+    few = lambda a: a[(a > 1) & (a <= 100)]  # noqa: E731
+    single = d[d <= 100]
+    assert len(single) / (3 * 640 * 400) * 1e6 < 150 and np.median(single) == 1, d
+    assert few(d).sum() < 0.5 * few(runs).sum(), (few(d), few(runs))
