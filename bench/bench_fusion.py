@@ -1,13 +1,25 @@
 """Fusion, masks and the worn view on synthetic sets: prints the issue-10 numbers.
 
-    python bench/bench_fusion.py SET [SET ...] [--frame 1] [--register] [--threads 2]
+    python bench/bench_fusion.py SET [SET ...] [--frame 1] [--limit N] [--ids 000003 ...]
+                                 [--per-view] [--per-recording] [--dump DIR] [--register]
 
 Each SET is a folder written by ``fillmass synth`` (its ``_gt/`` is read here, never by the
-estimators). Printed per set: median mask IoU of the ``depth`` segmenter against the visible
-ground truth (opaque / transparent containers, over views and recordings), the median distance
-of the fused container points (from the depth masks, and from the ground-truth masks) to the
-true surface, the time of back-projection (vectorised numpy vs Open3D) and of the fusion of the
-three fixed views, and with ``--register`` the worn view's pose errors.
+estimators). Printed per set:
+
+- mask IoU of the ``depth`` segmenter against the visible ground truth (views whose true mask
+  has >= 50 px), median over views and recordings: opaque / transparent containers, per
+  container kind and transparency, per view (``--per-view``), with the share of views that
+  failed (IoU 0);
+- the median (over recordings) of the median distance of the fused container points to the true
+  surface, from the depth masks and from the ground-truth masks, and the share of points within
+  3 mm and 10 mm;
+- times per frame: back-projection (bare numpy, Open3D, ``view_cloud``), fusion of the three
+  fixed views, the segmenter and the container points when the caller passes its clouds (as the
+  pipeline does) and when the segmenter back-projects itself;
+- with ``--register`` the worn view's pose errors.
+
+``--dump DIR`` writes, per recording, the rgb of each view with the depth mask (green) and the
+true mask's outline (red) for looking at failures.
 """
 
 from __future__ import annotations
@@ -17,6 +29,7 @@ import json
 import os
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -57,13 +70,66 @@ def numpy_backproject(fr, stride: int) -> np.ndarray:
     return pc @ T[:3, :3].T + T[:3, 3]
 
 
+CP_KW: dict = {}
+
+
+def _med(v) -> float:
+    return float(np.median(v)) if len(v) else float("nan")
+
+
+def _dump(path: Path, frames, masks, gt_masks, title: str) -> None:
+    """Per view, a crop around the true mask (x3): rgb with the depth mask (green) and the true
+    outline (red), and the depth (black: invalid)."""
+    import cv2
+
+    tiles = []
+    for n in sorted(masks):
+        fr = frames[n]
+        bgr = np.ascontiguousarray(fr.rgb[..., ::-1])
+        over = bgr.copy()
+        m = masks[n].mask
+        if m is not None:
+            over[m] = (0.5 * over[m] + np.array([0, 120, 0])).astype(np.uint8)
+        g = gt_masks.get(n)
+        if g is not None:
+            cnt, _ = cv2.findContours(g.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(over, cnt, -1, (0, 0, 255), 1)
+        d = fr.depth
+        dv = np.zeros_like(bgr)
+        if d is not None:
+            dd = np.nan_to_num((np.clip(d, 0.3, 2.5) - 0.3) / 2.2 * 255, nan=0).astype(np.uint8)
+            dv = cv2.applyColorMap(dd, cv2.COLORMAP_TURBO)
+            dv[~np.isfinite(d)] = 0
+        h, w = g.shape if g is not None else bgr.shape[:2]
+        ys, xs = np.nonzero(g) if g is not None and g.any() else (np.array([h // 2]), np.array([w // 2]))
+        cy, cx = int(np.median(ys)), int(np.median(xs))
+        half = 60
+        y0, x0 = min(max(0, cy - half), h - 2 * half), min(max(0, cx - half), w - 2 * half)
+        crop = lambda im: cv2.resize(im[y0:y0 + 2 * half, x0:x0 + 2 * half], None, fx=2.5, fy=2.5,
+                                     interpolation=cv2.INTER_NEAREST)
+        tiles.append(np.hstack([crop(over), crop(dv)]))
+    img = np.hstack(tiles)
+    cv2.putText(img, title, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+    cv2.imwrite(str(path), img)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sets", type=Path, nargs="+")
     ap.add_argument("--frame", type=int, default=1)
     ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--limit", type=int, default=0, help="first N recordings of each set (0: all)")
+    ap.add_argument("--ids", nargs="*", default=None)
+    ap.add_argument("--per-view", action="store_true")
+    ap.add_argument("--per-recording", action="store_true")
+    ap.add_argument("--dump", type=Path, default=None)
     ap.add_argument("--register", action="store_true")
+    ap.add_argument("--points", default="", help="container_points options, e.g. 'erode=3,min_confidence=0.5'")
+    ap.add_argument("--no-timing", action="store_true", help="skip the back-projection timings")
     a = ap.parse_args()
+    for kv in filter(None, a.points.split(",")):
+        k, v = kv.split("=")
+        CP_KW[k.strip()] = float(v) if "." in v else int(v)
 
     import cv2
     import trimesh
@@ -73,34 +139,45 @@ def main() -> int:
     from recon.clouds import CloudConfig, fit_table_plane, view_cloud
     from recon.masks import container_points, mask_iou, segment_container
     from recon.pointfusion import FusionConfig, fuse_clouds
-    from recon.registration import pose_error, register_cloud
 
     print(f"cores: {os.cpu_count()}, frame {a.frame}, stride {a.stride}")
+    if a.dump:
+        a.dump.mkdir(parents=True, exist_ok=True)
     for root in a.sets:
         iou = {False: [], True: []}
-        dist_depth, dist_gt, t_np, t_o3d, t_fuse, t_masks, reg, t_bare = [], [], [], [], [], [], [], []
+        by_kind: dict[tuple, list] = defaultdict(list)
+        by_view: dict[tuple, list] = defaultdict(list)
+        dist = {"depth": [], "gt": []}
+        within = {"depth": [], "gt": []}
+        t = defaultdict(list)
+        reg = []
         recs = list_recordings(root).recordings
+        if a.ids:
+            recs = [r for r in recs if r.id in a.ids]
+        elif a.limit:
+            recs = recs[: a.limit]
         for rec in recs:
             gt_dir = root / "_gt" / rec.id
             scene = json.loads((gt_dir / "scene.json").read_text())
             transparent = bool(scene["container"]["transparent"])
+            kind = scene["container"]["kind"]
             frames, _ = view_frames(rec, a.frame)
             posed = {n: f for n, f in frames.items() if f.camera is not None and f.depth is not None}
             t0 = time.perf_counter()
             clouds = {n: view_cloud(f, config=CloudConfig(stride=a.stride)) for n, f in posed.items()}
             t1 = time.perf_counter()
-            fused = fuse_clouds(clouds, config=FusionConfig(voxel=0.005))
-            t2 = time.perf_counter()
-            t_np.append(t1 - t0)
-            t_fuse.append(t2 - t0)
-            t3 = time.perf_counter()
-            for f in posed.values():
-                o3d_backproject(f, a.stride)
-            t_o3d.append(time.perf_counter() - t3)
-            t5 = time.perf_counter()
-            for f in posed.values():
-                numpy_backproject(f, a.stride)
-            t_bare.append(time.perf_counter() - t5)
+            fuse_clouds(clouds, config=FusionConfig(voxel=0.005))
+            t["view_cloud"].append(t1 - t0)
+            t["fusion"].append(time.perf_counter() - t0)
+            if not a.no_timing:
+                t3 = time.perf_counter()
+                for f in posed.values():
+                    o3d_backproject(f, a.stride)
+                t["o3d"].append(time.perf_counter() - t3)
+                t5 = time.perf_counter()
+                for f in posed.values():
+                    numpy_backproject(f, a.stride)
+                t["bare"].append(time.perf_counter() - t5)
             P = np.concatenate([c.points for c in clouds.values()])
             N = np.concatenate([c.normals for c in clouds.values()])
             try:
@@ -109,23 +186,48 @@ def main() -> int:
                 print(f"  {rec.id}: no table plane ({e})")
                 continue
             t4 = time.perf_counter()
-            masks = segment_container(posed, method="depth", plane=pl)
-            t_masks.append(time.perf_counter() - t4)
+            masks = segment_container(posed, method="depth", plane=pl, clouds=clouds)
+            t["masks_given_clouds"].append(time.perf_counter() - t4)
+            if not a.no_timing:
+                t6 = time.perf_counter()
+                segment_container(posed, method="depth", plane=pl)
+                t["masks_alone"].append(time.perf_counter() - t6)
             gt_masks = {}
+            row = []
             for n, m in masks.items():
                 g = cv2.imread(str(gt_dir / "masks" / f"{n}_rgb_visible_{a.frame:04d}.png"), 0) > 0
                 gt_masks[n] = g
                 if g.sum() < 50:
                     continue
-                iou[transparent].append(mask_iou(m.mask, g) if m.mask is not None else 0.0)
+                v = mask_iou(m.mask, g) if m.mask is not None else 0.0
+                iou[transparent].append(v)
+                by_kind[(kind, transparent)].append(v)
+                by_view[(n, transparent)].append(v)
+                row.append(f"{n} {v:.2f}" + ("" if m.status == "ok" else " (failed)"))
             solid = trimesh.load(gt_dir / "container_solid.ply", force="mesh")
             T = np.load(gt_dir / "container_poses.npy")[a.frame]
-            for ms, acc in ((masks, dist_depth), (gt_masks, dist_gt)):
-                cp = container_points(clouds, ms, voxel=0.003)
+            dd = {}
+            for key, ms in (("depth", masks), ("gt", gt_masks)):
+                t7 = time.perf_counter()
+                cp = container_points(clouds, ms, voxel=0.003, frames=posed, **CP_KW)
+                if key == "depth":
+                    t["container_points"].append(time.perf_counter() - t7)
                 if len(cp):
                     local = (cp.points - T[:3, 3]) @ T[:3, :3]
-                    acc.append(float(np.median(surface_distance(solid, local))))
+                    d = surface_distance(solid, local)
+                    dist[key].append(float(np.median(d)))
+                    within[key].append((float(np.mean(d < 0.003)), float(np.mean(d < 0.01))))
+                    dd[key] = f"{np.median(d) * 1000:.1f} mm ({len(cp)} pts)"
+            if a.per_recording:
+                print(f"  {rec.id} {kind:<8}{' T' if transparent else '  '} held={scene.get('held')}: "
+                      f"{', '.join(row)}; points {dd.get('depth', '-')} / gt {dd.get('gt', '-')}", flush=True)
+            if a.dump:
+                _dump(a.dump / f"{root.name}_{rec.id}.png", posed, masks, gt_masks,
+                      f"{rec.id} {kind} {'transparent' if transparent else 'opaque'} " + " ".join(row))
             if a.register and "c4" in frames and frames["c4"].depth is not None:
+                from recon.registration import pose_error, register_cloud
+
+                fused = fuse_clouds(clouds, config=FusionConfig(voxel=0.005))
                 H = np.array(scene["head_pose_ir1_to_world"])
                 off = np.eye(4)
                 off[:3, 3] = (-0.0148, -0.0003, -0.0004)  # rgb in the ir1 frame (D435_IMAGER_OFFSETS)
@@ -135,19 +237,32 @@ def main() -> int:
                                    source_depth=f4.depth, source_intrinsics=f4.intrinsics)
                 e = pose_error(r.pose, H @ off) if r.pose is not None else (np.inf, np.inf)
                 reg.append((e[0], e[1], r.fitness, r.inlier_rmse, r.trusted, r.seconds))
-        print(f"\n{root} ({len(recs)} recordings)")
-        for t, name in ((False, "opaque"), (True, "transparent")):
-            v = iou[t]
-            print(f"  mask IoU, depth segmenter, {name:<11}: median {np.median(v) if v else float('nan'):.3f} "
-                  f"over {len(v)} views")
-        print(f"  container points to true surface, median of recordings: depth masks "
-              f"{np.median(dist_depth) * 1000 if dist_depth else float('nan'):.2f} mm ({len(dist_depth)}), "
-              f"ground-truth masks {np.median(dist_gt) * 1000 if dist_gt else float('nan'):.2f} mm ({len(dist_gt)})")
-        print(f"  back-projection of 3 views (stride {a.stride}): bare numpy {np.median(t_bare):.4f} s, "
-              f"Open3D create_from_depth_image {np.median(t_o3d):.4f} s, view_cloud (with normals, edges, "
-              f"IR confidence) {np.median(t_np):.3f} s (median per frame)")
-        print(f"  fusion of the 3 fixed views (clouds + voxel grid + outliers): {np.median(t_fuse):.3f} s; "
-              f"depth segmenter {np.median(t_masks):.3f} s (median per frame)")
+        print(f"\n{root} ({len(recs)} recordings, frame {a.frame})")
+        print("  | containers | views | median IoU | views IoU >= 0.5 | failed (IoU 0) |")
+        print("  |---|---|---|---|---|")
+        rows = [("opaque", iou[False]), ("transparent", iou[True])]
+        rows += [(f"{k}{' (transparent)' if tr else ''}", v) for (k, tr), v in sorted(by_kind.items())]
+        if a.per_view:
+            rows += [(f"view {n}{' (transparent)' if tr else ' (opaque)'}", v) for (n, tr), v in sorted(by_view.items())]
+        for name, v in rows:
+            v = np.asarray(v)
+            print(f"  | {name} | {len(v)} | {_med(v):.3f} | {np.mean(v >= 0.5) if len(v) else float('nan'):.2f} | "
+                  f"{np.mean(v == 0) if len(v) else float('nan'):.2f} |")
+        for key, name in (("depth", "depth masks"), ("gt", "ground-truth masks")):
+            w = np.asarray(within[key]) if within[key] else np.full((1, 2), np.nan)
+            print(f"  container points to the true surface, {name}: median {_med(dist[key]) * 1000:.2f} mm "
+                  f"({len(dist[key])} recordings; within 3 / 10 mm: {np.median(w[:, 0]):.2f} / {np.median(w[:, 1]):.2f})")
+        if not a.no_timing:
+            print(f"  back-projection of 3 views (stride {a.stride}): bare numpy {_med(t['bare']):.4f} s, "
+                  f"Open3D create_from_depth_image {_med(t['o3d']):.4f} s, view_cloud (with normals, edges, "
+                  f"IR confidence) {_med(t['view_cloud']):.3f} s (median per frame)")
+            print(f"  fusion of the 3 fixed views (clouds + voxel grid + outliers): {_med(t['fusion']):.3f} s; "
+                  f"depth segmenter {_med(t['masks_given_clouds']):.3f} s given the clouds, "
+                  f"{_med(t['masks_alone']):.3f} s alone; container points {_med(t['container_points']):.3f} s "
+                  "(median per frame)")
+        else:
+            print(f"  depth segmenter given the clouds {_med(t['masks_given_clouds']):.3f} s; container points "
+                  f"{_med(t['container_points']):.3f} s (median per frame)")
         if reg:
             ok = [x[0] <= 2.0 and x[1] <= 0.01 for x in reg]
             print(f"  view-4 pose within 2 deg / 1 cm: {sum(ok)} of {len(reg)}; trusted {sum(x[4] for x in reg)}; "

@@ -46,9 +46,12 @@ def main() -> int:
         print(f"depth segmenter failed: {m.reason}")
         return 1
     ys, xs = np.nonzero(m.mask)
-    pts = fr.camera.back_project(np.column_stack([xs, ys]).astype(float), depth[ys, xs])
+    dm = m.mask if m.depth_mask is None else m.depth_mask  # where the box's depth lies
+    dy, dx = np.nonzero(dm)
+    pts = fr.camera.back_project(np.column_stack([dx, dy]).astype(float), depth[dy, dx])
     pts = pts[np.isfinite(pts).all(axis=1)]
     lo, hi = np.percentile(pts, [5, 95], axis=0)
+    print(f"mask: {m.reason or 'no note'}")
     print(f"cluster: {m.area} px, columns {xs.min()}-{xs.max()}, rows {ys.min()}-{ys.max()}, "
           f"3D extent {np.round((hi - lo) * 100, 1).tolist()} cm, {np.median(pl.height(pts)) * 100:.1f} cm above the table")
     bgr = rgb[..., ::-1].copy()

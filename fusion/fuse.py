@@ -197,7 +197,8 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
     posed = {n: f for n, f in seg_frames.items() if f.camera is not None}
     try:
         masks = segment_container(posed if config.masks == "depth" else seg_frames, method=config.masks,
-                                  plane=plane, given=given, maskrcnn_weights=config.maskrcnn_weights)
+                                  plane=plane, given=given, maskrcnn_weights=config.maskrcnn_weights,
+                                  clouds=clouds)
     except Exception as e:  # a segmenter that cannot run (no weights) fails the masks, not the run
         from recon.masks import MaskResult
 
@@ -229,8 +230,10 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
 
         t3 = time.perf_counter()
         src = view_cloud(f, config=ccfg)
+        # The fixed views' table plane fixes view 4's tilt and height (recon.registration's
+        # "gravity" search).
         r = register_cloud(src.points, scene.points, source_colors=src.colors, target_colors=scene.colors,
-                           source_depth=f.depth, source_intrinsics=f.intrinsics)
+                           source_depth=f.depth, source_intrinsics=f.intrinsics, plane=plane)
         reg_report[n] = r.to_dict()
         if r.trusted:
             c = view_cloud(f, config=ccfg, pose=r.pose)
@@ -243,14 +246,35 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
 
     # Container points: inside the masks, hand (skin) removed; then the ROI around them.
     t4 = time.perf_counter()
-    cp = container_points({n: c for n, c in clouds.items() if n in masks}, masks, voxel=config.voxel)
+    cp = container_points({n: c for n, c in clouds.items() if n in masks}, masks, voxel=config.voxel,
+                          frames={n: f for n, f in frames.items() if n in clouds and f.camera is not None})
     if len(cp):
         roi = Roi.around(cp.points, config.roi_margin)
         report["roi"] = roi.to_dict()
     else:
         report["status"], report["reason"] = "failed", "no container points (no view has a usable mask)"
+    # The worn view, when its pose is trusted: the fixed views' container points projected into
+    # it (no depth test: as view 4 sees them they lie on the container's far side, hidden by its
+    # near side). It then votes in the visual hull below like the fixed views, which flags it
+    # when it disagrees.
+    worn_cams = {}
+    for n, rr in reg_report.items():
+        if not rr.get("trusted") or not len(cp) or frames[n].depth is None:
+            continue
+        from recon.masks import MaskResult
+        from recon.registration import posed_camera, project_points_mask
+
+        pose = np.asarray(rr["pose_camera_to_world"], dtype=np.float64)
+        scale = frames[n].intrinsics.width / 640.0  # the disc radius was measured at 640x360
+        m4 = project_points_mask(cp.points, pose, frames[n].intrinsics, radius=max(1, round(4 * scale)))
+        if m4.sum() >= 50:
+            masks[n] = MaskResult(n, "rgb", m4, "ok", "fixed views' container points projected with the registered pose")
+            worn_cams[n] = posed_camera(pose, frames[n].intrinsics)
+        else:
+            masks[n] = MaskResult(n, "rgb", None, "failed", "registered, but the container points project to < 50 px")
+        report["segmenter"]["views"][n] = masks[n].to_dict()
     ok_masks = {n: m.mask for n, m in masks.items() if m.status == "ok" and n in clouds}
-    cams = {n: frames[n].camera for n in ok_masks}
+    cams = {n: (frames[n].camera if frames[n].camera is not None else worn_cams[n]) for n in ok_masks}
     if len(ok_masks) >= 2 and len(cp):
         try:
             hull = visual_hull(ok_masks, cams, voxel=0.005, bounds=(roi.lo - 0.05, roi.hi + 0.05))
@@ -274,7 +298,7 @@ def read_mask_folder(folder: Path, recording_id: str, views: Sequence[str]) -> t
     masks : dict view -> (h, w) uint8 or None
     problems : dict view -> str (missing or unreadable file, named)
     """
-    import cv2
+    from .ccm import ImageFileError, read_png
 
     out: dict[str, np.ndarray | None] = {}
     problems: dict[str, str] = {}
@@ -284,10 +308,11 @@ def read_mask_folder(folder: Path, recording_id: str, views: Sequence[str]) -> t
             out[v] = None
             problems[v] = f"missing mask file {p}"
             continue
-        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if img is None:
+        try:  # the header first: a mask PNG may claim 10^10 pixels
+            img = read_png(p)
+        except ImageFileError as e:
             out[v] = None
-            problems[v] = f"unreadable mask file {p}"
+            problems[v] = f"mask file refused: {e}"
             continue
         out[v] = img
     return out, problems
@@ -398,4 +423,7 @@ def run_fuse(
         write_fuse_outputs(out / rid, result)
         statuses[rec.id] = result.report["status"] + (f": {result.report['reason']}" if result.report.get("reason") else "")
         log(f"recording {rec.id}: {statuses[rec.id]}")
+        for v, d in sorted((result.report.get("views") or {}).items()):
+            if isinstance(d, dict) and d.get("status") == "failed":
+                log(f"  {v}: not used: {d.get('reason')}")
     return statuses

@@ -10,22 +10,62 @@ The ``depth`` segmenter (the default, no learned weights) works on the registere
 1. every posed view is cut into smooth-depth regions: a pixel is a boundary when it has no depth,
    sits on a depth jump (:func:`recon.clouds.depth_edges` with a tighter threshold than the
    cloud's), lies on or below the table plane (found from the data), or looks like skin
-   (hue 0-40 deg, saturation 0.2-0.75: the hand that holds the container, whose depth is
-   continuous with the container's where the fingers touch it);
+   (hue 8-36 deg, saturation 0.2-0.7: the hand that holds the container, whose depth is
+   continuous with the container's where the fingers touch it). With a single posed view the
+   large planes of the room (walls) are boundaries too; with several, their agreement rules
+   the walls out and the planes (which also slice through containers held near a wall) are
+   not fitted;
 2. a region is a candidate when its 3D extent is object-sized (2-45 cm: walls, the torso and
-   the floor are larger), it stands above the table, within reach of the calibration board,
-   and it is not mostly skin;
+   the floor are larger), it stands above the table (its top at least 3.5 cm above the plane:
+   lower, flat pieces are the table lifted by the sensor's smooth depth error), no higher than
+   65 cm (the head), within reach of the calibration board, and it is not mostly skin.
+   Regions too large are split once more 3 cm above the table (an object standing on the
+   table joins it where the table's depth is lifted). A candidate's score is its area,
+   discounted beyond a 25 cm extent (the torso), at the image border (furniture, the robot),
+   and raised when skin touches it (the hand holds the container);
 3. across views the candidate supported by the most other views (3D centroids within 12 cm)
-   wins; in each view the candidates near the winner are merged, holes filled, and the
-   depth-edge pixels on the near side of the jump given back.
+   wins. In each view the largest candidate of the winning cluster is the object; pieces of
+   the same view join it only when they touch it in 3D (within 1.2 cm: a container cut by a
+   label or a handle), so a forearm near the hand stays out. A view with no candidate in the
+   cluster (its container merged with the torso or a wall) takes its pixels whose points lie
+   within 1.5 cm of the other views' object points;
+4. the region grows back over the depth-edge pixels on its side of the jump, and becomes its
+   convex hull (container outlines are nearly convex in the image) less the hand: the skin
+   blobs that reach out of the hull (fingers join the palm and arm outside the outline, while
+   skin-coloured print lies inside it) and, on an opaque container, the pixels whose depth
+   lies more than 3 cm behind it (the background seen through a handle);
+5. rgb outline: the depth outline sits a few pixels off the rgb one (the stereo window's
+   ramps, the depth-to-rgb registration; on the real CCM id12 box 38 px at 1280 wide). A
+   shift of the mask (up to 3 % of the width) is taken when it puts the outline on clearly
+   stronger rgb edges (1.3x, edges blurred by 1 % of the width so that the usual small
+   offsets do not move it); then GrabCut (OpenCV) in a band of 6 px (at 1280 wide) either
+   side of the outline, with the mask's core as certain foreground and the hand as certain
+   background. When the mask was shifted, :attr:`MaskResult.depth_mask` keeps where the
+   container's depth lies, for :func:`container_points`.
 
-Transparent containers: depth passes through glass, so step 1 finds only the rims and the
-surfaces behind; where no view finds an object-sized region the result says so
-(``status="failed"``) rather than guessing.
+Hand and arm, in short: skin colour cuts the hand out of the depth regions (step 1), skin
+blobs reaching out of the outline are removed from it (step 4) and are certain background for
+GrabCut (step 5); the sleeved forearm is left out by geometry (step 3: it does not touch the
+container in 3D; the hand between them was cut), and :func:`container_points` drops what the
+other views see, at its depth, outside their masks. IR is not used by the segmenter (not
+tried yet); :func:`recon.clouds.view_cloud` lowers the confidence of points on dark or
+saturated IR, which ``container_points(min_confidence=...)`` can drop.
+
+Transparent containers: depth passes through glass, so step 1 finds only the rims, a
+container's filling and the surfaces behind; a region whose hull is mostly without depth or
+with depth behind it is taken for glass and its hull is kept whole (holes and the background
+seen through it included). This is where the segmenter is weakest: where no view finds the
+rims as an object-sized region the result says so (``status="failed"``) rather than guessing,
+and the hull of the rims often misses the glass's lower part.
+
+Speed: a caller that already has the views' clouds (:func:`recon.clouds.view_cloud`, world
+frame) passes them (``clouds=``), or the dense world points (``world_points=``, as
+:func:`world_grid` makes them), and nothing is back-projected twice.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,6 +93,7 @@ __all__ = [
     "visual_hull",
     "container_points",
     "mask_iou",
+    "world_grid",
 ]
 
 MaskMethod = Literal["given", "depth", "maskrcnn"]
@@ -77,6 +118,10 @@ class MaskResult:
         Empty when ``ok``, else what went wrong; may also note a fallback.
     score : float
         Segmenter-specific confidence (NaN when not applicable).
+    depth_mask : (h, w) bool or None
+        Where the depth of the container lies, when that differs from ``mask`` (the ``depth``
+        segmenter moved the mask onto the rgb outline because the registered depth is offset
+        from it, as in real CCM frames); ``None``: ``mask`` holds for the depth too.
     """
 
     view: str
@@ -85,6 +130,7 @@ class MaskResult:
     status: Literal["ok", "failed"]
     reason: str = ""
     score: float = float("nan")
+    depth_mask: np.ndarray | None = None
 
     @property
     def area(self) -> int:
@@ -194,6 +240,34 @@ class DepthSegmenterConfig:
         merged into its mask.
     use_skin : bool
         Cut regions at skin-coloured pixels (the hand).
+    single_view_wall_planes : int
+        Wall planes fitted when only one posed view is given (``wall_planes`` applies with
+        several; 0 by default: with 6, the planes sliced through held containers on the
+        synthetic set of seed 501, median opaque IoU 0.60 -> 0.82 without them).
+    min_top : float
+        A candidate's top (95th percentile of its heights) must be this far above the table, m.
+    split_clearance : float
+        Too-large regions are split again above this height over the table, m.
+    typical_extent : float
+        Candidates larger than this (m) have their score discounted by ``(typical / extent)^2``.
+    touch, cross_view_tolerance : float
+        A region of the view joins the object when its points come within ``touch`` m of it; a
+        view without a region takes the pixels within ``cross_view_tolerance`` m of the other
+        views' object points.
+    convex_outline, print_inside, print_margin, behind, glass_share, max_hull_growth
+        Step 4: take the hull; a skin blob is print (kept) when ``print_inside`` of it lies in
+        the hull eroded by ``print_margin`` px; pixels more than ``behind`` m behind the object
+        are background (opaque only); a hull with at least ``glass_share`` of its pixels
+        without depth or behind is glass; a hull larger than ``max_hull_growth`` times the
+        region is not used.
+    rgb_refine, refine_band, refine_iterations, refine_glass
+        Step 5: GrabCut in a band of ``refine_band`` px (at 1280 wide) around the outline,
+        ``refine_iterations`` iterations, on glass too when ``refine_glass``; a box larger
+        than ``refine_max_px`` pixels is solved at a lower resolution.
+    align_max, align_min, align_gain
+        Step 5: search shifts up to ``align_max`` of the width; take one larger than
+        ``align_min`` of the width that raises the mean (blurred) rgb edge strength along the
+        outline by ``align_gain``.
     """
 
     edge_jump: float = 0.008
@@ -205,19 +279,39 @@ class DepthSegmenterConfig:
     hull_voxel: float = 0.005
     hull_half_size: float = 0.25
     hull_tolerance: int = 2
-    wall_planes: int = 6
+    wall_planes: int = 0
     wall_threshold: float = 0.04
     wall_min_span: float = 0.6
     table_clearance: float = 0.012
     min_extent: float = 0.02
     max_extent: float = 0.45
-    max_height: float = 0.9
+    max_height: float = 0.65
     reach: float = 1.3
     max_skin: float = 0.5
     min_area: float = 2e-4
     link: float = 0.12
     merge_factor: float = 1.5
     use_skin: bool = True
+    single_view_wall_planes: int = 6
+    min_top: float = 0.035
+    split_clearance: float = 0.03
+    typical_extent: float = 0.25
+    touch: float = 0.012
+    convex_outline: bool = True
+    print_inside: float = 0.95
+    print_margin: int = 2
+    behind: float = 0.03
+    glass_share: float = 0.35
+    max_hull_growth: float = 2.0
+    rgb_refine: bool = True
+    refine_band: int = 6
+    refine_iterations: int = 3
+    refine_glass: bool = True
+    refine_max_px: int = 40000
+    align_max: float = 0.03
+    align_min: float = 0.012
+    align_gain: float = 1.3
+    cross_view_tolerance: float = 0.015
 
 
 def skin_mask(rgb: np.ndarray) -> np.ndarray:
@@ -259,12 +353,17 @@ def _creases(pw: np.ndarray, k: int, deg: float) -> np.ndarray:
     return out
 
 
-def _background_planes(frames: Mapping[str, ViewFrame], cfg: DepthSegmenterConfig) -> list[Plane]:
+def _background_planes(frames: Mapping[str, ViewFrame], cfg: DepthSegmenterConfig,
+                       clouds: Mapping[str, ViewCloud] | None = None) -> list[Plane]:
     """Large planes of the static scene (walls, floor, table sides) from a sample of the views."""
     from .clouds import CloudConfig, fit_planes, view_cloud
 
     pts = []
-    for fr in frames.values():
+    for n, fr in frames.items():
+        c = clouds.get(n) if clouds else None
+        if c is not None and c.frame == "world" and len(c):
+            pts.append(c.points[:: max(1, len(c) // 15000)])
+            continue
         c = view_cloud(fr, config=CloudConfig(stride=4, edge_margin=0))
         pts.append(c.points)
     P = np.concatenate(pts)
@@ -282,21 +381,42 @@ def _background_planes(frames: Mapping[str, ViewFrame], cfg: DepthSegmenterConfi
     return big
 
 
-def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list[Plane] = ()):
-    import cv2
+def world_grid(fr: ViewFrame, cloud: ViewCloud | None = None) -> np.ndarray:
+    """(h, w, 3) float32: each rgb pixel's depth back-projected to world (NaN without depth).
 
-    cam = fr.camera
+    With ``cloud`` (that view's :func:`recon.clouds.view_cloud` at stride 1, world frame) its
+    points are scattered onto the grid instead of back-projecting again; the pixels it rejected
+    (no depth, out of range, depth edges) stay NaN.
+    """
     depth = np.asarray(fr.depth, dtype=np.float32)
     h, w = depth.shape
+    if (cloud is not None and cloud.frame == "world" and len(cloud)
+            and len(cloud) > 0.5 * np.isfinite(depth).sum()):
+        pw = np.full((h, w, 3), np.nan, np.float32)
+        px = cloud.pixels
+        pw[px[:, 1], px[:, 0]] = cloud.points
+        return pw
+    cam = fr.camera
     xy = camera_rays(cam.intrinsics, 1)
     pc = np.empty((h, w, 3), dtype=np.float32)
     pc[..., 0] = xy[..., 0] * depth
     pc[..., 1] = xy[..., 1] * depth
     pc[..., 2] = depth
     Rw = cam.R.T.astype(np.float32)
-    pw = pc @ Rw.T + cam.center.astype(np.float32)
+    return pc @ Rw.T + cam.center.astype(np.float32)
+
+
+def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list[Plane] = (),
+             pw: np.ndarray | None = None):
+    import cv2
+
+    depth = np.asarray(fr.depth, dtype=np.float32)
+    h, w = depth.shape
+    if pw is None:
+        pw = world_grid(fr)
     height = pw @ plane.normal.astype(np.float32) - np.float32(plane.offset)
-    valid = np.isfinite(depth)
+    # A grid scattered from a cloud lacks the pixels the cloud rejected: no depth for us either.
+    valid = np.isfinite(depth) & np.isfinite(pw[..., 0])
     # The ramps span a given number of sensor pixels: scale the step with the resolution.
     step = max(1, int(round(cfg.edge_step * w / 1280)))
     edges = depth_edges(depth, jump=cfg.edge_jump, floor=cfg.edge_floor, step=step)
@@ -333,6 +453,10 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
             return
         if not (0.0 < hc <= cfg.max_height) or np.hypot(c[0], c[1]) > cfg.reach:
             return
+        # A flat piece no higher than a few cm is the table itself, where the smooth depth
+        # error (~1 cm at 1.5 m) lifts it above the fitted plane.
+        if np.percentile(plane.height(p), 95) < cfg.min_top:
+            return
         # Skin share of the region with its boundary ring (skin pixels are cut out of it).
         ring = cv2.dilate(sub.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
         sk = skin[y0 : y0 + bh, x0 : x0 + bw][ring].mean() if cfg.use_skin else 0.0
@@ -342,7 +466,10 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
         # in the middle of the fixed views), more often the robot or furniture close by.
         border = x0 <= 1 or y0 <= 1 or x0 + bw >= w - 1 or y0 + bh >= h - 1
         # The held container touches the hand: skin on its outline makes it likelier.
-        score = area * (0.2 if border else 1.0) * (2.0 if sk >= 0.02 else 1.0)
+        # Containers are hand-sized: a region approaching the torso's size (the extent limit
+        # lets the largest boxes through) is discounted.
+        size = min(1.0, (cfg.typical_extent / extent) ** 2)
+        score = area * size * (0.2 if border else 1.0) * (2.0 if sk >= 0.02 else 1.0)
         regions.append(_Region(fr.view, i, c, extent, area, float(score)))
 
     for i in range(1, n):
@@ -359,6 +486,22 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
         for j in range(1, n2):
             consider(n + j, lab, stats_all)
         edges = edges | (big & cr)
+    if cfg.split_clearance > cfg.table_clearance and too_big.any():
+        # An object standing on the table joins it where the smooth depth error lifts the
+        # table above the clearance: split the too-large regions (only those) higher up, and
+        # let the mask grow back down (``_finish_mask``) afterwards.
+        big = np.isin(lab, np.flatnonzero(too_big))
+        with np.errstate(invalid="ignore"):
+            high = height >= cfg.split_clearance
+        n0 = int(lab.max()) + 1
+        n2, lab2, stats2, _ = cv2.connectedComponentsWithStats((big & high).astype(np.uint8), connectivity=4)
+        lab = np.where(lab2 > 0, lab2 + n0, np.where(big, 0, lab)).astype(lab.dtype)
+        stats_all = np.zeros((n0 + n2, stats2.shape[1]), stats2.dtype)
+        stats_all[n0:] = stats2
+        stats_all[n0] = 0
+        too_big = np.zeros(n0 + n2, bool)
+        for j in range(1, n2):
+            consider(n0 + j, lab, stats_all)
     grow_ok = valid & ~low & ~skin
     return regions, lab, edges, depth, pw, grow_ok
 
@@ -375,6 +518,9 @@ def _finish_mask(lab: np.ndarray, labels: list[int], edges: np.ndarray, depth: n
     # test, although they belong to the object.
     ys, xs = np.nonzero(m)
     ref = pw[ys, xs]
+    ref = ref[np.isfinite(ref).all(axis=1)]
+    if len(ref) < 3:
+        return ndimage.binary_fill_holes(m)
     if len(ref) > 20000:
         ref = ref[:: len(ref) // 20000 + 1]
     tree = cKDTree(ref)
@@ -384,7 +530,12 @@ def _finish_mask(lab: np.ndarray, labels: list[int], edges: np.ndarray, depth: n
         ry, rx = np.nonzero(ring)
         if len(ry) == 0:
             break
-        d, _ = tree.query(pw[ry, rx], distance_upper_bound=grow)
+        q = pw[ry, rx]
+        fin = np.isfinite(q).all(axis=1)
+        ry, rx, q = ry[fin], rx[fin], q[fin]
+        if len(ry) == 0:
+            break
+        d, _ = tree.query(q, distance_upper_bound=grow)
         ok = np.isfinite(d)
         if not ok.any():
             break
@@ -397,11 +548,257 @@ def _finish_mask(lab: np.ndarray, labels: list[int], edges: np.ndarray, depth: n
     return m
 
 
+def _region_points(lab: np.ndarray, pw: np.ndarray, labels: list[int], cap: int = 6000) -> np.ndarray:
+    """(n, 3) float: world points of the given labels (subsampled to ``cap``)."""
+    p = pw[np.isin(lab, labels)]
+    p = p[np.isfinite(p).all(axis=1)]
+    return p[:: len(p) // cap + 1] if len(p) > cap else p
+
+
+def _touching(regs: list[_Region], seed: _Region, lab: np.ndarray, pw: np.ndarray, center: np.ndarray,
+              cfg: DepthSegmenterConfig) -> list[int]:
+    """Labels of the seed region and of the regions that touch it (transitively) in 3D."""
+    from scipy.spatial import cKDTree
+
+    chosen = [seed.label]
+    pool = [r for r in regs if r.label != seed.label
+            and np.linalg.norm(r.centroid - center) < cfg.link * cfg.merge_factor]
+    tree = cKDTree(_region_points(lab, pw, chosen))
+    changed = True
+    while changed and pool:
+        changed = False
+        for r in list(pool):
+            q = _region_points(lab, pw, [r.label], cap=1500)
+            if not len(q):
+                pool.remove(r)
+                continue
+            d, _ = tree.query(q, distance_upper_bound=cfg.touch)
+            if np.isfinite(d).mean() >= 0.02 or np.isfinite(d).sum() >= 5:
+                chosen.append(r.label)
+                pool.remove(r)
+                tree = cKDTree(_region_points(lab, pw, chosen))
+                changed = True
+    return chosen
+
+
+def _from_other_views(lab, edges, depth, pw, grow_ok, others: list[np.ndarray], center: np.ndarray,
+                      cfg: DepthSegmenterConfig) -> np.ndarray | None:
+    """This view's object pixels from the other views' object points (or None)."""
+    import cv2
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    if not others:
+        return None
+    ref = np.concatenate(others)
+    if len(ref) < 20:
+        return None
+    tree = cKDTree(ref)
+    with np.errstate(invalid="ignore"):
+        near = grow_ok & (np.linalg.norm(pw - center.astype(np.float32), axis=2) < cfg.max_extent / 2)
+    ys, xs = np.nonzero(near)
+    if len(ys) == 0:
+        return None
+    d, _ = tree.query(pw[ys, xs], distance_upper_bound=cfg.cross_view_tolerance)
+    m = np.zeros(lab.shape, bool)
+    m[ys[np.isfinite(d)], xs[np.isfinite(d)]] = True
+    h, w = m.shape
+    if m.sum() < max(20, int(cfg.min_area * h * w)):
+        return None
+    m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)).astype(bool)
+    n, cc, st, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+    big = 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA])) if n > 1 else 0
+    keep = (st[:, cv2.CC_STAT_AREA] >= 0.2 * st[big, cv2.CC_STAT_AREA])
+    keep[0] = False
+    m = keep[cc]
+    return ndimage.binary_fill_holes(m)
+
+
+def _align_to_rgb(m: np.ndarray, rgb: np.ndarray, cfg: DepthSegmenterConfig) -> tuple[np.ndarray, tuple[int, int]]:
+    """Shift a depth mask onto the rgb outline it belongs to.
+
+    Real CCM depth, registered to rgb by the device, can sit 10-30 px (at 1280 wide) off the
+    rgb outline of a held object (the id12 box); the simulated offset is under 3 px. The
+    shift (within ``align_max`` of the width) that puts the mask's outline on the strongest
+    rgb edges is taken when it beats no shift clearly (``align_gain``), else none.
+    """
+    import cv2
+
+    h, w = m.shape
+    r = int(round(cfg.align_max * w))
+    if r < 2:
+        return m, (0, 0)
+    gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    g = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3))
+    # Spread the edges over the few pixels the depth outline may be off anyway (the stereo
+    # ramps), so that only a larger offset can win over no shift.
+    g = cv2.GaussianBlur(g, (0, 0), max(1.0, cfg.align_min * w / 3))
+    ring = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(ring)
+    if len(ys) < 20:
+        return m, (0, 0)
+    if len(ys) > 3000:
+        ys, xs = ys[:: len(ys) // 3000 + 1], xs[:: len(xs) // 3000 + 1]
+
+    def score(dx: int, dy: int) -> float:
+        u, v = xs + dx, ys + dy
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return float(g[v[ok], u[ok]].mean()) if ok.mean() > 0.9 else 0.0
+
+    best, best_s = (0, 0), score(0, 0)
+    base = best_s
+    step = max(1, r // 8)
+    for dy in range(-r, r + 1, step):
+        for dx in range(-r, r + 1, step):
+            sc = score(dx, dy)
+            if sc > best_s:
+                best, best_s = (dx, dy), sc
+    cx, cy = best
+    for dy in range(cy - step, cy + step + 1):
+        for dx in range(cx - step, cx + step + 1):
+            if abs(dx) <= r and abs(dy) <= r:
+                sc = score(dx, dy)
+                if sc > best_s:
+                    best, best_s = (dx, dy), sc
+    if best == (0, 0) or best_s < cfg.align_gain * base or max(abs(best[0]), abs(best[1])) <= cfg.align_min * w:
+        return m, (0, 0)
+    M = np.float32([[1, 0, best[0]], [0, 1, best[1]]])
+    out = cv2.warpAffine(m.astype(np.uint8), M, (w, h), flags=cv2.INTER_NEAREST).astype(bool)
+    return out, best
+
+
+def _rgb_refine(m: np.ndarray, fr: ViewFrame, hand: np.ndarray, cfg: DepthSegmenterConfig) -> np.ndarray:
+    """Snap a depth mask to the rgb outline (GrabCut in a box around it).
+
+    Real and simulated depth outlines sit a few pixels off the rgb ones (the stereo window's
+    ramps, the depth-to-rgb registration): the mask's core is kept as certain foreground, the
+    band of ``refine_band`` pixels either side of its outline is left to the colour models, and
+    the hand (skin reaching out of the outline) is certain background.
+    """
+    import cv2
+
+    h, w = m.shape
+    band = max(1, int(round(cfg.refine_band * w / 1280)))
+    k = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    fg = cv2.erode(m.astype(np.uint8), k).astype(bool)
+    near = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    if fg.sum() < 20:
+        return m
+    ys, xs = np.nonzero(near)
+    pad = 3 * band + 4
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    gc = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
+    sub = (slice(y0, y1), slice(x0, x1))
+    gc[near[sub]] = cv2.GC_PR_BGD
+    gc[m[sub]] = cv2.GC_PR_FGD
+    gc[fg[sub]] = cv2.GC_FGD
+    gc[hand[sub] & ~fg[sub]] = cv2.GC_BGD
+    img = np.ascontiguousarray(fr.rgb[sub][..., ::-1])
+    ch, cw = gc.shape
+    # GrabCut's cost grows with the box: a large one (a close view at full resolution) is
+    # solved at a lower resolution, its certain core and background kept at full.
+    f = min(1.0, float(np.sqrt(cfg.refine_max_px / max(1, ch * cw))))
+    if f < 1.0:
+        size = (max(8, int(round(cw * f))), max(8, int(round(ch * f))))
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        gc_s = cv2.resize(gc, size, interpolation=cv2.INTER_NEAREST)
+    else:
+        gc_s = gc
+    bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut seeds its colour models by k-means from OpenCV's global random state, which every
+    # earlier call advances: without a fixed seed a recording's mask would depend on what the
+    # process computed before it (a cached re-run and a fresh one would disagree).
+    cv2.setRNGSeed(0)
+    try:
+        cv2.grabCut(img, gc_s, None, bgd, fgd, cfg.refine_iterations, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:
+        return m
+    res = ((gc_s == cv2.GC_FGD) | (gc_s == cv2.GC_PR_FGD)).astype(np.uint8)
+    if f < 1.0:
+        res = cv2.resize(res, (cw, ch), interpolation=cv2.INTER_NEAREST)
+    res = res.astype(bool)
+    out = np.zeros_like(m)
+    out[sub] = (res & near[sub] & ~(hand[sub] & ~fg[sub])) | fg[sub]
+    # Keep the piece(s) that hold the certain core.
+    n, cc = cv2.connectedComponents(out.astype(np.uint8), connectivity=4)
+    if n > 2:
+        keep = np.zeros(n, bool)
+        keep[np.unique(cc[fg & out])] = True
+        keep[0] = False
+        out = keep[cc]
+    return out
+
+
+def _outline(m: np.ndarray, fr: ViewFrame, depth: np.ndarray, pw: np.ndarray,
+             cfg: DepthSegmenterConfig) -> tuple[np.ndarray, str, np.ndarray | None]:
+    """The object's outline from its depth region: the region's convex hull, less the hand.
+
+    Container outlines are nearly convex in the image (boxes, cups, glasses), and what the
+    depth region misses inside its hull is (a) texture the skin test took for the hand, (b)
+    mixed or dropped pixels at creases and rims, (c) for glass, the pixels where the depth
+    passed through to the background or was lost. The hull is kept less: the skin blobs that
+    reach out of it (the hand: fingers on the container join the palm and the arm outside the
+    outline, whereas skin-coloured print lies within it), and, on an opaque container, the
+    pixels whose depth lies well behind the object's (the background seen through a handle).
+    A region is taken for glass when most of its hull has no depth or depth behind it.
+    """
+    import cv2
+
+    if not cfg.convex_outline or m.sum() < 20:
+        return m, "", None
+    pts = cv2.findNonZero(m.astype(np.uint8))
+    hull = np.zeros(m.shape, np.uint8)
+    cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+    hull = hull.astype(bool)
+    skin = skin_mask(fr.rgb) if cfg.use_skin else np.zeros(m.shape, bool)
+    n, cc, st, _ = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    hand = np.zeros(m.shape, bool)
+    if n > 1:
+        # Print lies within the outline; the fingers reach its edge (and the palm beyond).
+        k = 2 * cfg.print_margin + 1
+        core = cv2.erode(hull.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+        inside = np.bincount(cc[core], minlength=n)
+        frac = inside / np.maximum(st[:, cv2.CC_STAT_AREA], 1)
+        is_hand = frac < cfg.print_inside
+        is_hand[0] = False
+        hand = is_hand[cc]
+    zin = depth[m & np.isfinite(depth)]
+    if len(zin) < 10:
+        return m, "", None
+    zref = np.percentile(zin, 90)
+    with np.errstate(invalid="ignore"):
+        behind = np.isfinite(depth) & (depth > zref + cfg.behind)
+    see_through = float(((behind | ~np.isfinite(depth)) & hull).sum()) / max(1, int(hull.sum()))
+    glass = see_through >= cfg.glass_share
+    out = hull & ~hand
+    if not glass:
+        out &= ~behind
+    # Keep the hull only where it adds a fringe, not a second object: a hull that more than
+    # doubles the region means the region is two pieces far apart.
+    if out.sum() > cfg.max_hull_growth * m.sum():
+        out = m & ~hand
+    shift = (0, 0)
+    on_depth = out
+    if cfg.align_max > 0 and not glass:
+        out, shift = _align_to_rgb(out, fr.rgb, cfg)
+        if shift != (0, 0):
+            out &= ~hand
+    if cfg.rgb_refine and (cfg.refine_glass or not glass):
+        out = _rgb_refine(out, fr, hand, cfg)
+    if shift != (0, 0):
+        return out, f"shifted by {shift[0]:+d}, {shift[1]:+d} px onto the rgb outline", on_depth
+    return out, ("glass-like: the outline is the hull of the rims and holes" if glass else ""), None
+
+
 def segment_depth(
     frames: Mapping[str, ViewFrame],
     plane: Plane,
     *,
     config: DepthSegmenterConfig = DepthSegmenterConfig(),
+    clouds: Mapping[str, ViewCloud] | None = None,
+    world_points: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, MaskResult]:
     """The held container from registered depth, the table plane and skin colour.
 
@@ -412,6 +809,12 @@ def segment_depth(
     plane : Plane
         The table plane (:func:`recon.clouds.fit_table_plane`).
     config : DepthSegmenterConfig
+    clouds : mapping view -> ViewCloud or None
+        The views' clouds the caller already has (world frame): used for the wall planes, and,
+        when made at stride 1, scattered into the dense world points instead of
+        back-projecting the depth again.
+    world_points : mapping view -> (h, w, 3) float or None
+        Dense world points per view (:func:`world_grid`), NaN without depth; take precedence.
 
     Returns
     -------
@@ -431,9 +834,19 @@ def segment_depth(
             continue
         per_view[name] = None
     posed = {n: frames[n] for n in per_view}
-    walls = _background_planes(posed, config) if posed and config.wall_planes > 0 else []
+    # Several views rule out a piece of wall by their agreement; a single view cannot, so it
+    # removes the large planes instead (they cost ~1 s and, on synthetic sets, slice through
+    # containers held near a wall).
+    n_walls = config.wall_planes if len(posed) > 1 else max(config.wall_planes, config.single_view_wall_planes)
+    walls = (_background_planes(posed, dataclasses.replace(config, wall_planes=n_walls), clouds)
+             if posed and n_walls > 0 else [])
     for name in posed:
-        per_view[name] = _regions(frames[name], plane, config, walls)
+        grid = None
+        if world_points is not None and world_points.get(name) is not None:
+            grid = np.asarray(world_points[name], np.float32)
+        elif clouds is not None and clouds.get(name) is not None:
+            grid = world_grid(frames[name], clouds[name])
+        per_view[name] = _regions(frames[name], plane, config, walls, grid)
     cands = [r for regs, *_ in per_view.values() for r in regs]
     if not cands:
         for name in per_view:
@@ -452,14 +865,42 @@ def segment_depth(
             best, best_key = i, key
     sel = dist[best] < config.link
     center = np.mean(C[sel], axis=0)
+    # Per view, the agreed object's own region (the one of the winning cluster nearest the
+    # centre), then the pieces that touch it in 3D (a container cut by a label, a handle or the
+    # fingers). Pieces that are merely near (the forearm, 5-15 cm away beyond the hand that the
+    # skin test cut out) stay out.
+    primary: dict[str, list[_Region]] = {}
+    for i in np.flatnonzero(sel):
+        r = cands[i]
+        cur = primary.get(r.view)
+        # The view's largest piece of the cluster (score: area, border, skin contact): a small
+        # piece near the centre is more often the hand's cuff or a finger than the container.
+        if cur is None or r.score > cur[0].score:
+            primary[r.view] = [r]
+    ref_pts = {}
+    for name, regs_etc in per_view.items():
+        if name in primary:
+            lab, pw = regs_etc[1], regs_etc[4]
+            ref_pts[name] = _region_points(lab, pw, [primary[name][0].label])
     for name, (regs, lab, edges, depth, pw, grow_ok) in per_view.items():
-        mine = [r for r in regs if np.linalg.norm(r.centroid - center) < config.link * config.merge_factor]
-        if not mine:
+        if name in primary:
+            m = _finish_mask(lab, _touching(regs, primary[name][0], lab, pw, center, config),
+                             edges, depth, pw, grow_ok)
+            m, why, dm = _outline(m, frames[name], depth, pw, config)
+            out[name] = MaskResult(name, "rgb", m, "ok", reason=why, score=float(best_key[0]), depth_mask=dm)
+            continue
+        # No region of this view joined the agreed object (it merged with the torso or a
+        # wall, or fell apart): take this view's pixels whose points lie on the surfaces the
+        # other views found, within the calibration's error.
+        others = [p for n, p in ref_pts.items() if n != name]
+        m = _from_other_views(lab, edges, depth, pw, grow_ok, others, center, config)
+        if m is None:
             out[name] = _failed(name, "no region near the object the other views agree on "
                                       f"(at {np.round(center, 3).tolist()} m)")
             continue
-        m = _finish_mask(lab, [r.label for r in mine], edges, depth, pw, grow_ok)
-        out[name] = MaskResult(name, "rgb", m, "ok", score=float(best_key[0]))
+        m, why, dm = _outline(m, frames[name], depth, pw, config)
+        out[name] = MaskResult(name, "rgb", m, "ok", reason="from the other views' points" + (f"; {why}" if why else ""),
+                               score=float(best_key[0]), depth_mask=dm)
     ok = {n: r.mask for n, r in out.items() if r.status == "ok"}
     if config.hull_clean and len(ok) >= 3:
         # What one view took along (the forearm, a piece of the chest) the others rule out:
@@ -581,6 +1022,8 @@ def segment_container(
     given: Mapping[str, np.ndarray | None] | None = None,
     depth_config: DepthSegmenterConfig = DepthSegmenterConfig(),
     maskrcnn_weights: str | Path | None = None,
+    clouds: Mapping[str, ViewCloud] | None = None,
+    world_points: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, MaskResult]:
     """Container masks of every view by the named method.
 
@@ -593,6 +1036,8 @@ def segment_container(
     given : mapping view -> array, for ``given``.
     depth_config : DepthSegmenterConfig
     maskrcnn_weights : path or None
+    clouds, world_points : mappings or None
+        For ``depth``: what the caller has already back-projected (see :func:`segment_depth`).
 
     Returns
     -------
@@ -604,7 +1049,7 @@ def segment_container(
     if method == "depth":
         if plane is None:
             return {n: _failed(n, "no table plane: the depth segmenter needs one") for n in frames}
-        return segment_depth(frames, plane, config=depth_config)
+        return segment_depth(frames, plane, config=depth_config, clouds=clouds, world_points=world_points)
     if method == "maskrcnn":
         return segment_maskrcnn(frames, weights=maskrcnn_weights)
     raise ValueError(f"unknown mask method {method!r} (choose from {METHODS})")
@@ -756,12 +1201,18 @@ def container_points(
     drop_skin: bool = True,
     voxel: float = 0.0,
     outliers: bool = True,
+    frames: Mapping[str, ViewFrame] | None = None,
+    min_confidence: float = 0.0,
+    carve_tolerance: float = 0.015,
+    carve_dilate: int = 2,
 ) -> ContainerPoints:
     """The points of each view's cloud whose pixel lies inside that view's container mask.
 
     Parameters
     ----------
     clouds : mapping view -> ViewCloud (world frame, with ``pixels``)
+        The per-view clouds the caller already has (:func:`recon.clouds.view_cloud`): nothing
+        is back-projected here.
     masks : mapping view -> MaskResult or (h, w) bool
     erode : int
         Erode masks by this many pixels first: boundary pixels mix container and background.
@@ -771,18 +1222,46 @@ def container_points(
         Voxel down-sampling (m); 0 keeps every point.
     outliers : bool
         Statistical outlier removal (Open3D, 20 neighbours, 2 sigma).
+    frames : mapping view -> ViewFrame or None
+        With the posed views' frames, each point is checked against the other views (space
+        carving with their depth): a point that another view sees outside its (dilated) mask,
+        with that view's depth there not in front of the point (so nothing hides it), is
+        dropped: the hand and forearm a mask took along, the background seen through glass,
+        mixed pixels that float off the outline.
+    min_confidence : float
+        Drop points whose cloud confidence is below this (near depth edges, dark or saturated
+        IR, far range; see :class:`recon.clouds.CloudConfig`).
+    carve_tolerance : float
+        Another view's depth may lie this far (m) in front of a point before it counts as
+        hiding it (depth noise and calibration error).
+    carve_dilate : int
+        Masks are dilated by this many pixels for the check (calibration error).
     """
     import cv2
 
     names = [n for n in clouds if n in masks]
-    pts, nrm, vid, conf = [], [], [], []
-    for i, n in enumerate(names):
+    mk: dict[str, np.ndarray] = {}
+    for n in names:
         m = masks[n]
         if isinstance(m, MaskResult):
             if m.status != "ok" or m.mask is None:
                 continue
-            m = m.mask
-        m = np.asarray(m, bool)
+            m = m.mask if m.depth_mask is None else m.depth_mask
+        mk[n] = np.asarray(m, bool)
+    carve = {}
+    if frames is not None and carve_tolerance > 0:
+        for n, m in mk.items():
+            fr = frames.get(n)
+            if fr is None or fr.camera is None or fr.depth is None:
+                continue
+            k = 2 * carve_dilate + 1
+            carve[n] = (fr.camera, cv2.dilate(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool),
+                        np.asarray(fr.depth, np.float32))
+    pts, nrm, vid, conf = [], [], [], []
+    for i, n in enumerate(names):
+        if n not in mk:
+            continue
+        m = mk[n]
         if erode > 0:
             m = cv2.erode(m.astype(np.uint8), np.ones((2 * erode + 1,) * 2, np.uint8)).astype(bool)
         c = clouds[n]
@@ -792,9 +1271,30 @@ def container_points(
         inb = (px[:, 1] < m.shape[0]) & (px[:, 0] < m.shape[1])
         keep = np.zeros(len(c), bool)
         keep[inb] = m[px[inb, 1], px[inb, 0]]
+        if min_confidence > 0:
+            keep &= c.confidence >= min_confidence
         if drop_skin and keep.any():
             col = c.colors[keep][None]
             keep[np.flatnonzero(keep)[skin_mask(col)[0]]] = False
+        idx = np.flatnonzero(keep)
+        for o, (cam, dm, dep) in carve.items():
+            if o == n or not len(idx):
+                continue
+            uv, z = cam.project(c.points[idx])
+            h, w = dm.shape
+            with np.errstate(invalid="ignore"):
+                ui = np.rint(uv[:, 0])
+                vi = np.rint(uv[:, 1])
+                seen = (z > 0) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
+            ui = np.where(seen, ui, 0).astype(np.int64)
+            vi = np.where(seen, vi, 0).astype(np.int64)
+            other = dep[vi, ui]
+            with np.errstate(invalid="ignore"):
+                exposed = seen & np.isfinite(other) & (other >= z - carve_tolerance)
+            bad = exposed & ~dm[vi, ui]
+            idx = idx[~bad]
+        keep = np.zeros(len(c), bool)
+        keep[idx] = True
         pts.append(c.points[keep])
         nrm.append(c.normals[keep] if c.normals is not None else np.zeros((keep.sum(), 3)))
         vid.append(np.full(int(keep.sum()), i))

@@ -122,7 +122,7 @@ def test_real_held_box_stands_out(shared_data):
     assert 660 < np.median(xs) < 790 and 260 < np.median(ys) < 410
     assert 5000 < m.area < 25000
     # Most of the box's blue face is in the mask. (The real depth is offset by ~10-30 px from
-    # the rgb at this outline, so the mask also takes a strip of wall on the box's right.)
+    # the rgb at this outline; the segmenter moves the mask back onto the rgb edges.)
     rgb = fr.rgb.astype(int)
     blue = (rgb[..., 2] > rgb[..., 0] + 25) & (rgb[..., 2] > rgb[..., 1] + 10)
     box = np.zeros_like(blue)
@@ -130,6 +130,9 @@ def test_real_held_box_stands_out(shared_data):
     face = blue & box
     assert face.sum() > 4000
     assert (m.mask & face).sum() > 0.6 * face.sum()
+    # The box's depth lies where the mask was before it was moved onto the rgb outline.
+    dm = m.mask if m.depth_mask is None else m.depth_mask
+    ys, xs = np.nonzero(dm)
     pts = fr.camera.back_project(np.column_stack([xs, ys]).astype(float), fr.depth[ys, xs])
     pts = pts[np.isfinite(pts).all(axis=1)]
     lo, hi = np.percentile(pts, [5, 95], axis=0)

@@ -127,7 +127,27 @@ def test_depth_segmenter_on_synthetic(synth_set):
     for n, m in res.items():
         gt = cv2.imread(str(synth_set / "_gt" / rec.id / "masks" / f"{n}_rgb_visible_0001.png"), 0) > 0
         ious.append(mask_iou(m.mask, gt) if m.mask is not None else 0.0)
-    assert np.median(ious) >= 0.6, ious
+    # The cup is found in every view (0.97 / 0.88 / 0.97 when this was written).
+    assert np.median(ious) >= 0.85 and min(ious) >= 0.6, ious
+
+    # Handed the clouds, the segmenter back-projects nothing itself and gives the same masks.
+    import recon.clouds as rc
+
+    def no_backprojection(*a, **k):
+        raise AssertionError("view_cloud called although the clouds were given")
+
+    full = {n: view_cloud(f) for n, f in posed.items()}
+    orig = rc.view_cloud
+    rc.view_cloud = no_backprojection
+    try:
+        again = segment_container(posed, method="depth", plane=pl, clouds=full)
+        one = segment_container({"c1": posed["c1"]}, method="depth", plane=pl, clouds={"c1": full["c1"]})
+    finally:
+        rc.view_cloud = orig
+    assert one["c1"].status == "ok"
+    for n in res:
+        if res[n].mask is not None:
+            assert mask_iou(res[n].mask, again[n].mask) > 0.95, n
 
     # Container points from the ground-truth masks lie on the true surface.
     import trimesh
@@ -141,3 +161,41 @@ def test_depth_segmenter_on_synthetic(synth_set):
     local = (cp.points - T[:3, 3]) @ T[:3, :3]
     d = _surface_distance(solid, local)
     assert np.median(d) < 0.006, np.median(d)
+    # From the depth masks, checked against the other views' depth: as close.
+    cp = container_points(clouds, res, voxel=0.003, frames=posed)
+    assert len(cp) > 100
+    d = _surface_distance(solid, (cp.points - T[:3, 3]) @ T[:3, :3])
+    assert np.median(d) < 0.006, np.median(d)
+
+
+def _two_spheres_depth(cam: Camera, spheres) -> np.ndarray:
+    o, d = cam.pixel_rays()
+    best = np.full(len(o), np.inf)
+    for c, r in spheres:
+        oc = o - np.asarray(c, float)
+        b = np.einsum("ij,ij->i", oc, d)
+        disc = b * b - (np.einsum("ij,ij->i", oc, oc) - r * r)
+        s = -b - np.sqrt(np.where(disc > 0, disc, np.nan))
+        best = np.fmin(best, np.where(np.isfinite(s), s, np.inf))
+    pts = o + np.where(np.isfinite(best), best, np.nan)[:, None] * d
+    return cam.to_camera(pts)[:, 2].reshape(cam.height, cam.width).astype(np.float32)
+
+
+def test_container_points_carve_what_other_views_see_outside_their_masks():
+    """A mask that took the hand along (view c1) loses the hand's points: views c2 and c3 see
+    them, at their depth, outside their masks. Without the frames they stay."""
+    cup, hand = ((0.0, 0.0, 0.0), 0.08), ((0.0, 0.0, 0.15), 0.045)
+    cams = {n: _cam(e) for n, e in {"c1": (0.8, 0.6, 0.5), "c2": (-0.8, 0.6, 0.5), "c3": (0.0, 1.0, 0.2)}.items()}
+    frames, clouds, masks = {}, {}, {}
+    for n, cam in cams.items():
+        depth = _two_spheres_depth(cam, [cup, hand])
+        frames[n] = ViewFrame(n, cam, np.full((cam.height, cam.width, 3), 90, np.uint8), depth)
+        clouds[n] = view_cloud(frames[n])
+        masks[n] = _sphere_mask(cam) & np.isfinite(depth)
+    masks["c1"] = np.isfinite(frames["c1"].depth)  # cup and hand
+    r_cup = lambda p: np.abs(np.linalg.norm(p, axis=1) - 0.08)
+    loose = container_points(clouds, masks, outliers=False)
+    carved = container_points(clouds, masks, outliers=False, frames=frames)
+    assert np.mean(r_cup(loose.points) > 0.01) > 0.03  # the hand is in (4 % of the points)
+    assert np.mean(r_cup(carved.points) > 0.01) < 0.01  # and carved out
+    assert len(carved) > 0.7 * (r_cup(loose.points) < 0.01).sum()  # the cup stays
