@@ -6,13 +6,19 @@ Make a set first (any seed; say which in the numbers you report):
 
 then
 
-    python bench/bench_capacity.py /tmp/cap_synth [--masks visible|amodal] [--frames 0 1 2]
-        [--estimators lode auto ...] [--points] [--lode-speed]
+    python bench/bench_capacity.py /tmp/cap_synth [--masks visible|amodal|depth] [--frames 0 1 2]
+        [--estimators lode auto ...] [--points] [--lode-speed] [--cache DIR] [--ids 000000 ...]
 
 (``auto`` uses the points, when given, only to tell a transparent container: its depth misses
 the fitted surface, and it gets a glass's walls.)
 
-Masks are the generator's ``_gt`` masks (``_gt/<id>/masks/c{n}_rgb_{visible,amodal}_NNNN.png``),
+``--masks depth`` runs what ``fillmass estimate`` runs: :func:`fusion.pipeline.capacity_observation`
+(the views' clouds, the table plane found from them, ``recon.masks``' depth masks and the
+container points inside them); ``--cache DIR`` keeps those observations as ``DIR/<id>.npz``
+(masks, cameras, points, table; plain arrays, read without pickle) so that a second run fits
+again without recomputing the masks (delete the folder after changing ``recon/masks.py``).
+
+Otherwise masks are the generator's ``_gt`` masks (``_gt/<id>/masks/c{n}_rgb_{visible,amodal}_NNNN.png``),
 cameras the recording's own calibration (read with :mod:`fusion.ccm`), so this measures the
 estimators on perfect segmentation. ``--points`` adds depth points: the recording's depth frames
 back-projected inside the (eroded) ``_gt`` visible mask — through glass that is the background,
@@ -21,7 +27,10 @@ boxes are scored with ``box_capacity="cavity"`` here (CCM's own annotation of bo
 volume; the difference is ~2 % for cardboard walls).
 
 Prints the CORSMAL capacity score ``mean(exp(-|est - gt| / gt))`` (-1 scores 0) per estimator,
-overall and per container kind, the median relative error, failures and seconds per recording.
+overall and per container kind, the median relative error, failures and seconds per recording,
+and the time of the whole ``estimate_capacity`` call per recording (every estimator asked; the
+silhouette estimators and ``auto`` share their fits within a call, so an estimator's own seconds
+depend on which ran before it: the total is the number to compare).
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fusion.ccm import open_recording  # noqa: E402
+from calib.camera import Camera, Intrinsics  # noqa: E402
 from recon.capacity import ESTIMATORS, CapacityObservation, FrameObservation, estimate_capacity  # noqa: E402
 from recon.lode import lode_centroid, lode_scan  # noqa: E402
 
@@ -79,10 +89,68 @@ def observation(root: Path, rid: str, *, masks: str, frames: list[int], points: 
     return CapacityObservation(tuple(out)), scene
 
 
+def save_observation(obs: CapacityObservation, path: Path) -> None:
+    """Write an observation as plain arrays (``np.load`` without pickle reads it back)."""
+    d: dict[str, np.ndarray] = {"n_frames": np.array(len(obs.frames))}
+    for i, f in enumerate(obs.frames):
+        names = sorted(f.masks)
+        d[f"f{i}_views"] = np.array(names, dtype="U8")
+        for v in names:
+            c = f.cameras[v]
+            d[f"f{i}_{v}_K"], d[f"f{i}_{v}_dist"] = c.K, c.dist
+            d[f"f{i}_{v}_R"], d[f"f{i}_{v}_t"] = c.R, c.t
+            d[f"f{i}_{v}_wh"] = np.array([c.width, c.height])
+            d[f"f{i}_{v}_mask"] = np.asarray(f.masks[v], bool)
+        if f.points is not None:
+            d[f"f{i}_points"] = np.asarray(f.points, np.float32)
+            if f.normals is not None:
+                d[f"f{i}_normals"] = np.asarray(f.normals, np.float32)
+        if f.table is not None:
+            d[f"f{i}_table_n"], d[f"f{i}_table_d"] = np.asarray(f.table[0]), np.array(f.table[1])
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **d)
+    tmp.replace(path)
+
+
+def load_observation(path: Path, frames: list[int] | None = None) -> CapacityObservation:
+    z = np.load(path, allow_pickle=False)
+    out = []
+    for i in range(int(z["n_frames"])):
+        if frames is not None and i not in frames:
+            continue
+        cams, masks = {}, {}
+        for v in (str(x) for x in z[f"f{i}_views"]):
+            w, h = (int(x) for x in z[f"f{i}_{v}_wh"])
+            cams[v] = Camera(Intrinsics(z[f"f{i}_{v}_K"], w, h, z[f"f{i}_{v}_dist"]), z[f"f{i}_{v}_R"], z[f"f{i}_{v}_t"])
+            masks[v] = z[f"f{i}_{v}_mask"]
+        get = (lambda k: z[k].astype(float) if k in z else None)
+        table = (z[f"f{i}_table_n"], float(z[f"f{i}_table_d"])) if f"f{i}_table_n" in z else None
+        out.append(FrameObservation(cams, masks, get(f"f{i}_points"), get(f"f{i}_normals"), table))
+    return CapacityObservation(tuple(out))
+
+
+def depth_observation(root: Path, rid: str, *, frames: list[int], cache: Path | None):
+    """The pipeline's observation (depth masks) of a recording, from ``cache`` when there."""
+    scene = json.loads((root / "_gt" / rid / "scene.json").read_text())
+    path = None if cache is None else cache / f"{rid}_f{'-'.join(map(str, frames))}.npz"
+    if path is not None and path.exists():
+        return load_observation(path), scene
+    from fusion.pipeline import capacity_observation
+
+    obs, _notes = capacity_observation(open_recording(root, rid), frames=tuple(frames), masks="depth")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_observation(obs, path)
+    return obs, scene
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("root", type=Path)
-    ap.add_argument("--masks", choices=["visible", "amodal"], default="visible")
+    ap.add_argument("--masks", choices=["visible", "amodal", "depth"], default="visible",
+                    help="_gt visible / amodal masks, or the pipeline's depth masks (recon.masks)")
+    ap.add_argument("--cache", type=Path, default=None, help="keep --masks depth observations here (npz)")
+    ap.add_argument("--ids", nargs="+", default=None, help="only these recordings")
     ap.add_argument("--frames", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--estimators", nargs="+", default=list(DEFAULT), choices=ESTIMATORS)
     ap.add_argument("--points", action="store_true",
@@ -96,12 +164,18 @@ def main() -> None:
     rel = defaultdict(list)
     fails = defaultdict(int)
     secs = defaultdict(list)
-    ids = _ids(args.root)
+    total = []
+    ids = args.ids or _ids(args.root)
     for rid in ids:
-        obs, scene = observation(args.root, rid, masks=args.masks, frames=args.frames, points=args.points)
+        if args.masks == "depth":
+            obs, scene = depth_observation(args.root, rid, frames=args.frames, cache=args.cache)
+        else:
+            obs, scene = observation(args.root, rid, masks=args.masks, frames=args.frames, points=args.points)
         gt = scene["capacity_m3"]
         kind = scene["container"]["kind"]
+        t0 = time.perf_counter()
         res = estimate_capacity(obs, estimators=est, box_capacity="cavity")
+        total.append(time.perf_counter() - t0)
         line = [f"{rid} {kind:8s} gt {gt * 1e6:7.1f} mL"]
         for name, r in res.items():
             s = float(np.exp(-abs(r.capacity - gt) / gt)) if r.status == "ok" else 0.0
@@ -117,8 +191,9 @@ def main() -> None:
             print(" ".join(line), flush=True)
 
     kinds = sorted({k for d in scores.values() for k in d if k != "all"})
-    print(f"\n{len(ids)} recordings of {args.root}, _gt {args.masks} masks, frames {args.frames}"
-          f"{', depth points' if args.points else ''}\n")
+    what = "depth masks (fusion.pipeline.capacity_observation), their points" if args.masks == "depth" else \
+        f"_gt {args.masks} masks{', depth points' if args.points else ''}"
+    print(f"\n{len(ids)} recordings of {args.root}, {what}, frames {args.frames}\n")
     head = "| estimator | score | " + " | ".join(kinds) + " | median rel. err. | failures | s / recording |"
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
@@ -127,6 +202,10 @@ def main() -> None:
         per = " | ".join(f"{np.mean(d[k]):.3f} (n={len(d[k])})" for k in kinds)
         med = np.median(rel[name]) if rel[name] else float("nan")
         print(f"| {name} | {np.mean(d['all']):.3f} | {per} | {med:+.3f} | {fails[name]} | {np.mean(secs[name]):.3f} |")
+    t = np.array(total)
+    print(f"\nestimate_capacity, all {len(est)} estimators together: {t.mean():.3f} s / recording "
+          f"(median {np.median(t):.3f}, max {t.max():.3f}; {len(args.frames)} frame(s), "
+          f"{obs.frames[0].masks[next(iter(obs.frames[0].masks))].shape[::-1] if obs.frames and obs.frames[0].masks else '?'} px)")
 
     if args.lode_speed:
         sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

@@ -29,7 +29,7 @@ import numpy as np
 from calib.camera import Camera
 
 from .fit_points import PointFit, fit_box_points, fit_revolution_points, fit_round_points
-from .fit_silhouettes import SilhouetteFit, fit_silhouettes, revolution_from_fit
+from .fit_silhouettes import MaskField, SilhouetteFit, fit_silhouettes, initial_guess, revolution_from_fit
 from .lode import lode
 from .primitives import Box, Primitive, Revolution
 
@@ -141,13 +141,19 @@ class CapacityEstimate:
     width_top, width_bottom, height : float
         m; -1.0 when not estimated.
     uncertainty : float
-        Spread over frames (1.4826 x median absolute deviation, m^3); nan with one frame.
+        Spread over the frames kept (1.4826 x median absolute deviation, m^3); with one frame,
+        for the silhouette estimators, ``1.5 (1 - IoU) x capacity`` from that frame's misfit (a
+        volume's error grows with the unexplained fraction of its silhouettes); nan otherwise.
     status : {"ok", "failed"}
     reason : str
+        Why it failed; for an estimate that is ok, what it left out and why (views whose masks
+        disagree, frames that fit poorly or failed, transparency), "" when nothing.
     primitive : Primitive or None
         The fit of the frame whose capacity is nearest the median.
     seconds : float
-        Wall time of this estimator.
+        Wall time of this estimator. Estimators of one call share their per-frame work (the
+        masks' distance fields, the LoDE scan, the frustum and box fits): the first that needs a
+        fit pays for it.
     kind : str
         The kind whose walls were used ("" when failed).
     frames_used : int
@@ -209,6 +215,79 @@ def _points(frame: FrameObservation, obs: CapacityObservation):
     return p, (None if frame.normals is None else np.asarray(frame.normals, float).reshape(-1, 3))
 
 
+class _Frame:
+    """One frame's views, prepared masks and fits, shared by every estimator of one call.
+
+    The silhouette estimators and ``auto`` fit the same frustum (and ``auto`` the same box and
+    profile): each fit is made once per frame and view set, and each mask's distance field once.
+    """
+
+    def __init__(self, frame: FrameObservation):
+        self.frame = frame
+        names, cams, masks = _views(frame)
+        keep = [i for i, m in enumerate(masks) if np.count_nonzero(m) >= 20]
+        self.names = [names[i] for i in keep]
+        self.cams = [cams[i] for i in keep]
+        self.masks = [masks[i] for i in keep]
+        self.n_views_given = len(names)
+        self.up = _up(frame)
+        self._fields: list[MaskField] | None = None
+        self._fits: dict[tuple, SilhouetteFit] = {}
+        self._start: tuple | None = None
+
+    def start(self):
+        """(LoDE frustum start or None, its IoU per view), once per frame."""
+        if self._start is None:
+            self._start = (None, np.zeros(len(self.cams))) if len(self.cams) < 2 else \
+                initial_guess(self.cams, self.masks, self.up)
+        return self._start
+
+    @property
+    def fields(self) -> list[MaskField]:
+        if self._fields is None:
+            self._fields = [MaskField.from_mask(m) for m in self.masks]
+        return self._fields
+
+    def subset(self, views: tuple[int, ...]):
+        return ([self.cams[i] for i in views], [self.masks[i] for i in views],
+                [self.fields[i] for i in views])
+
+    def fit(self, kind: str, views: tuple[int, ...] | None = None, *, init: Primitive | None = None,
+            tag: str = "", points: np.ndarray | None = None) -> SilhouetteFit:
+        """Silhouette fit of ``kind`` on ``views`` (indices; all by default), memoised by ``tag``."""
+        views = tuple(range(len(self.cams))) if views is None else tuple(views)
+        key = (kind, views, tag)
+        if key not in self._fits:
+            if len(views) < 2:
+                self._fits[key] = SilhouetteFit(kind, None, "failed",
+                                                f"need masks in two views, have {len(views)} non-empty (>= 20 px)")
+            else:
+                if init is None and len(views) == len(self.cams):
+                    init = self.start()[0]
+                    if init is None:
+                        self._fits[key] = SilhouetteFit(kind, None, "failed",
+                                                        "no start: LoDE found no circle inside the masks")
+                        return self._fits[key]
+                cams, masks, fields = self.subset(views)
+                self._fits[key] = fit_silhouettes(cams, masks, kind=kind, up=self.up, init=init, fields=fields,
+                                                  points=points, loss=SILHOUETTE_LOSS, box_starts=BOX_STARTS)
+        return self._fits[key]
+
+    def memo(self, key, make):
+        """Any other per-frame result (LoDE, point fits), computed once."""
+        if key not in self._fits:
+            self._fits[key] = make()
+        return self._fits[key]
+
+    def revolution(self, views: tuple[int, ...], around: SilhouetteFit) -> SilhouetteFit:
+        # Keyed by the fit it is built about (the memo keeps that fit alive, so ids stay unique).
+        key = ("revolution-from", tuple(views), id(around))
+        if key not in self._fits:
+            cams, masks, fields = self.subset(views)
+            self._fits[key] = revolution_from_fit(cams, masks, around, fields=fields)
+        return self._fits[key]
+
+
 @dataclass
 class _FrameResult:
     primitive: Primitive | None
@@ -218,35 +297,47 @@ class _FrameResult:
     width_bottom: float = -1.0
     height: float = -1.0
     kind: str = ""
+    quality: float = float("nan")
+    """Mean IoU of the fit with the masks it kept (silhouette estimators)."""
+    notes: tuple[str, ...] = ()
 
 
-def _from_primitive(prim: Primitive, obs, walls, box_capacity) -> _FrameResult:
-    kind = _kind_of(prim, obs)
+def _from_primitive(prim: Primitive, obs, walls, box_capacity, *, kind: str | None = None,
+                    quality: float = float("nan"), notes: tuple[str, ...] = ()) -> _FrameResult:
+    kind = kind or _kind_of(prim, obs)
     return _FrameResult(prim, primitive_capacity(prim, kind, walls=walls, box_capacity=box_capacity),
                         width_top=prim.width_top, width_bottom=prim.width_bottom, height=prim.height,
-                        kind=kind)
+                        kind=kind, quality=quality, notes=notes)
 
 
-def _lode_frame(frame, obs, slices: bool) -> _FrameResult:
+def _lode_frame(fd: "_Frame", obs, slices: bool) -> _FrameResult:
+    # One scan gives both capacities: lode and lode_slices share it.
+    res = fd.memo(("lode",), lambda: _lode_once(fd.frame))
+    if isinstance(res, str):
+        return _FrameResult(None, -1.0, res)
+    cap = res.slice_volume if slices else res.capacity
+    return _FrameResult(None, cap, width_top=res.width, width_bottom=res.width, height=res.height,
+                        kind="round")
+
+
+def _lode_once(frame):
+    """LoDE's result on the frame, or why it could not run."""
     names, cams, masks = _views(frame)
     # LoDE uses two views; take views 1 and 2 when they have masks (as the official code).
     pick = [i for i, n in enumerate(names) if n in ("c1", "c2")]
     if len(pick) < 2:
         pick = list(np.argsort([-m.sum() for m in masks])[:2])
     if len(pick) < 2:
-        return _FrameResult(None, -1.0, f"LoDE needs two views with masks, have {len(names)}")
+        return f"LoDE needs two views with masks, have {len(names)}"
     cams2, masks2 = [cams[i] for i in pick], [masks[i] for i in pick]
     if any(not m.any() for m in masks2):
-        return _FrameResult(None, -1.0, f"empty mask in {[names[i] for i in pick]}")
+        return f"empty mask in {[names[i] for i in pick]}"
     res = lode(cams2, masks2)
-    if res.status != "ok":
-        return _FrameResult(None, -1.0, res.reason)
-    cap = res.slice_volume if slices else res.capacity
-    return _FrameResult(None, cap, width_top=res.width, width_bottom=res.width, height=res.height,
-                        kind="round")
+    return res if res.status == "ok" else res.reason
 
 
-def _points_frame(frame, obs, shape: str, walls, box_capacity) -> _FrameResult:
+def _points_frame(fd: "_Frame", obs, shape: str, walls, box_capacity) -> _FrameResult:
+    frame = fd.frame
     pts, nrm = _points(frame, obs)
     if pts is None:
         return _FrameResult(None, -1.0, "no container points (none given, or transparent)")
@@ -255,57 +346,231 @@ def _points_frame(frame, obs, shape: str, walls, box_capacity) -> _FrameResult:
     if shape == "box":
         fit = fit_box_points(pts, up=up)
     elif shape == "revolution":
-        base = fit_round_points(pts, nrm, kind="frustum", up=up)
+        base = fd.memo(("points", "frustum"), lambda: fit_round_points(pts, nrm, kind="frustum", up=up))
         if base.status != "ok":
             return _FrameResult(None, -1.0, base.reason)
         fit = fit_revolution_points(pts, base.primitive)
     else:
-        fit = fit_round_points(pts, nrm, kind=shape, up=up)
+        fit = fd.memo(("points", shape), lambda: fit_round_points(pts, nrm, kind=shape, up=up))
     if fit.status != "ok":
         return _FrameResult(None, -1.0, fit.reason)
     return _from_primitive(fit.primitive, obs, walls, box_capacity)
 
 
-def _silhouette_fit(frame, obs, shape: str) -> tuple[SilhouetteFit, list[Camera], list[np.ndarray]]:
-    names, cams, masks = _views(frame)
-    return fit_silhouettes(cams, masks, kind=shape, up=_up(frame)), cams, masks
-
-
-def _silhouettes_frame(frame, obs, shape: str, walls, box_capacity) -> _FrameResult:
-    fit, _, _ = _silhouette_fit(frame, obs, shape)
+def _silhouettes_frame(fd: _Frame, obs, shape: str, walls, box_capacity) -> _FrameResult:
+    if shape == "revolution":
+        fr = fd.fit("frustum")
+        fit = fd.revolution(tuple(range(len(fd.cams))), fr) if fr.status == "ok" else fr
+    elif shape == "cylinder":
+        # Started from the frustum fit: a few iterations from there instead of a fit from LoDE.
+        fr = fd.fit("frustum")
+        fit = fd.fit("cylinder", init=fr.primitive, tag="from-frustum") if fr.status == "ok" else fr
+    elif shape == "box":
+        # Started from the frustum fit, as auto's box (the same fit, made once).
+        fr = fd.fit("frustum")
+        fit = fd.fit("box", init=fr.primitive, tag="from-frustum") if fr.status == "ok" else fr
+    else:
+        fit = fd.fit(shape)
     if fit.status != "ok":
         return _FrameResult(None, -1.0, fit.reason)
-    return _from_primitive(fit.primitive, obs, walls, box_capacity)
+    return _from_primitive(fit.primitive, obs, walls, box_capacity, quality=float(np.mean(fit.iou)))
 
 
-def _auto_frame(frame, obs, walls, box_capacity) -> _FrameResult:
-    """Box or round by silhouette fit quality (1 - IoU) with a complexity penalty; a profile of
-    revolution when it shows a stem or explains the silhouettes clearly better than the frustum."""
-    fr, cams, masks = _silhouette_fit(frame, obs, "frustum")
+def _penalised(f: SilhouetteFit) -> float:
+    # Misfit is 1 - mean IoU over the views (global, unlike the robust pixel residuals, which
+    # forgive what they take for occlusion); 5 % more allowed per extra parameter beyond a
+    # cylinder's 7.
+    return (1.0 - float(np.mean(f.iou))) * (1 + 0.05 * (f.n_params - 7))
+
+
+OUTLIER_START = (0.2, 0.4)
+"""Before fitting, a view whose mask overlaps the LoDE start (placed by the other views) with
+an IoU below the first number, while the views' median is at least the second, is dropped."""
+
+BOX_STARTS = 2
+"""Box fits refine this many of their six yaw starts (see ``fit_silhouettes(box_starts=)``).
+One instead of two saves ~0.1 s a frame but lowered ``auto`` on boxes from 0.497 to 0.419 (dev
+sets 501 + 502, depth masks, frame 0, 18 boxes)."""
+
+SILHOUETTE_LOSS = "soft_l1"
+"""The robust loss of every silhouette fit here (:func:`recon.fit_silhouettes.fit_silhouettes`)."""
+
+OUTLIER_VIEW = (0.25, 0.6)
+"""A view is dropped from a frame's ``auto`` fit (three or more views) when its IoU with the
+fitted frustum is below the other views' median by more than the first number and below the
+second: its mask shows something else (the forearm, the person, another object) or misses most
+of the container. Chosen on dev sets 501/502 (depth masks)."""
+
+
+TRANSPARENT_DEPTH = 0.87
+"""A frame's container is taken for transparent when its points number fewer than this fraction
+of the pixels of its masks eroded by 2 px (what :func:`recon.masks.container_points` keeps: one
+point per valid depth pixel, less the hand's): depth through glass is lost in patches. On dev
+sets 501/502 (depth masks, median over 3 frames) the transparent containers read 0.62-0.95 and
+0.71-0.88, the opaque ones 0.83-0.97 and 0.92-0.96. It needs points one per pixel (no voxel
+down-sampling)."""
+TRANSPARENT_KIND: str | None = None
+"""The walls ``auto`` would give a transparent round container that shows no stem; None keeps
+the ``round`` (cup) walls. Transparency does not tell a glass from a clear plastic cup: on dev
+sets 501/502 half the transparent round containers are cups (the synthetic generator, like
+CCM's container 3, has clear cups), so glass walls for them would move as many estimates away
+as towards the truth."""
+USE_POINTS = False
+"""Whether ``auto`` adds an opaque container's depth points to its silhouette objective
+(:func:`recon.fit_silhouettes.fit_silhouettes` ``points=``). Off: on dev set 501 with depth masks
+(24 recordings, frames 0-2) the points lowered ``auto`` from 0.453 to 0.430 (cups 0.530 -> 0.489,
+glasses 0.410 -> 0.264: the masks' points include the hand, the forearm and depth through glass
+the valid-depth test misses; boxes 0.438 -> 0.455) and cost 50 % more time."""
+
+
+def _valid_depth_fraction(fd: "_Frame", pts: np.ndarray) -> float:
+    import cv2
+
+    kernel = np.ones((5, 5), np.uint8)
+    area = sum(int(np.count_nonzero(cv2.erode(m.astype(np.uint8), kernel))) for m in fd.masks)
+    return len(pts) / max(area, 1)
+
+
+@dataclass
+class _AutoFrame:
+    """``auto``'s fits of one frame: the views kept, the round and box candidates."""
+
+    views: tuple[int, ...] = ()
+    round: SilhouetteFit | None = None
+    box: SilhouetteFit | None = None
+    frustum: SilhouetteFit | None = None
+    reason: str = ""
+    notes: tuple[str, ...] = ()
+    transparent: bool | None = None
+
+
+def _auto_fits(fd: _Frame, obs) -> _AutoFrame:
+    """The frame's frustum on all views, then without a view that disagrees with the others; the
+    box on the kept views, started from the frustum; a profile of revolution when it shows a stem
+    or explains the silhouettes clearly better than the frustum."""
+    views = tuple(range(len(fd.cams)))
+    if len(views) < 2:
+        return _AutoFrame(reason=f"need masks in two views, have {len(views)} non-empty (>= 20 px)")
+    notes: list[str] = []
+    start, iou0 = fd.start()
+    if start is None:
+        return _AutoFrame(reason="no start: LoDE found no circle inside the masks")
+    if len(views) >= 3:
+        # A mask the start (placed by the other views) hardly overlaps shows something else.
+        med = float(np.median(iou0))
+        bad = [i for i in np.argsort(iou0) if iou0[i] < OUTLIER_START[0] and med >= OUTLIER_START[1]]
+        bad = bad[: len(views) - 2]
+        if bad:
+            views = tuple(i for i in views if i not in bad)
+            notes += [f"view {fd.names[i]} dropped (start IoU {iou0[i]:.2f} vs {med:.2f})" for i in bad]
+    fr = fd.fit("frustum", views, init=start if len(views) < len(fd.cams) else None)
     if fr.status != "ok":
-        return _FrameResult(None, -1.0, fr.reason)
-    candidates: list[SilhouetteFit] = [fr]
+        return _AutoFrame(reason=fr.reason)
+    if len(views) >= 3:
+        iou = np.asarray(fr.iou)
+        j = int(np.argmin(iou))
+        others = np.delete(iou, j)
+        if iou[j] < np.median(others) - OUTLIER_VIEW[0] and iou[j] < OUTLIER_VIEW[1]:
+            kept = tuple(i for i in views if i != j)
+            again = fd.fit("frustum", kept, init=fr.primitive, tag="refit")
+            if again.status == "ok":
+                notes.append(f"view {fd.names[j]} dropped (IoU {iou[j]:.2f} vs {np.median(others):.2f})")
+                views, fr = kept, again
+    pts, _ = _points(fd.frame, obs)
+    transparent = obs.transparent
+    if pts is not None:
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        valid = _valid_depth_fraction(fd, pts)
+        if transparent is None:
+            transparent = valid < TRANSPARENT_DEPTH
+        if transparent:
+            notes.append(f"transparent (depth on {valid:.0%} of the masks): silhouettes only")
+            pts = None
+    if not USE_POINTS:
+        pts = None
+    if pts is not None and len(pts) < 30:
+        pts = None
+    if pts is not None:
+        again = fd.fit("frustum", views, init=fr.primitive, tag="points", points=pts)
+        if again.status == "ok":
+            fr = again
+    out = _AutoFrame(views=views, round=fr, frustum=fr, notes=tuple(notes), transparent=transparent)
     if obs.kind in (None, "box"):
-        bx = fit_silhouettes(cams, masks, kind="box", up=_up(frame), init=fr.primitive)
+        bx = fd.fit("box", views, init=fr.primitive, tag="from-frustum" + ("+points" if pts is not None else ""),
+                    points=pts)
         if bx.status == "ok":
-            candidates.append(bx)
-
-    def penalised(f: SilhouetteFit) -> float:
-        # Misfit is 1 - mean IoU over the views (global, unlike the robust pixel residuals,
-        # which forgive what they take for occlusion); 5 % more allowed per extra parameter
-        # beyond a cylinder's 7.
-        return (1.0 - float(np.mean(f.iou))) * (1 + 0.05 * (f.n_params - 7))
-
-    best = min(candidates, key=penalised)
-    if obs.kind == "box":
-        best = candidates[-1] if isinstance(candidates[-1].primitive, Box) else best
-    if not isinstance(best.primitive, Box):
-        rev = revolution_from_fit(cams, masks, fr)
+            out.box = bx
+    if obs.kind != "box":
+        rev = fd.revolution(views, fr)
         if rev.status == "ok":
             stem = isinstance(rev.primitive, Revolution) and rev.primitive.stem_height > 0
             if stem or rev.iou.mean() > fr.iou.mean() + 0.02:
-                best = rev
-    return _from_primitive(best.primitive, obs, walls, box_capacity)
+                out.round = rev
+    return out
+
+
+def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
+    """Per-frame results of ``auto``, its family (box or round) chosen over all frames at once."""
+    fits = []
+    for fd in frames:
+        try:
+            fits.append(_auto_fits(fd, obs))
+        except (ValueError, np.linalg.LinAlgError) as e:  # a degenerate frame, reported
+            fits.append(_AutoFrame(reason=f"{type(e).__name__}: {e}"))
+    # One family for the recording: the container does not change between frames, a per-frame
+    # choice flips where one frame's masks are poor.
+    both = [f for f in fits if f.round is not None and f.box is not None]
+    if obs.kind == "box":
+        family = "box"
+    elif obs.kind is not None:
+        family = "round"
+    elif both:
+        # Voted by the frames whose masks the fits explain about as well as the best frame's
+        # (a frame whose masks took the forearm must not pick the shape).
+        q = np.array([max(np.mean(f.box.iou), np.mean(f.round.iou)) for f in both])
+        good = [f for f, qi in zip(both, q) if qi >= q.max() - QUALITY_MARGIN]
+        # Round's misfit is its better shape's: a profile's many parameters must not hand a
+        # stemmed glass to the box.
+        d = [_penalised(f.box) - min(_penalised(f.round), _penalised(f.frustum)) for f in good]
+        family = "box" if float(np.sum(d)) < 0 else "round"
+    else:
+        family = "round" if any(f.round is not None for f in fits) else "box"
+    # Transparency is the recording's: most frames' depth passes through the container.
+    seen = [f.transparent for f in fits if f.transparent is not None]
+    clear = bool(seen) and sum(seen) > len(seen) / 2
+    # A stem, too, is the recording's: a profile that shows one in fewer than half the frames is
+    # a notch of the masks (a hand, a cut), and those frames keep their frustum.
+    stems = [f for f in fits if f.round is not None and isinstance(f.round.primitive, Revolution)
+             and f.round.primitive.stem_height > 0]
+    n_round = sum(f.round is not None for f in fits)
+    keep_stems = len(stems) * 2 > n_round
+    out = []
+    for f in fits:
+        if family == "round" and any(f is g for g in stems) and not keep_stems and f.frustum is not None:
+            f.round = f.frustum
+            f.notes = f.notes + ("a stem in fewer than half the frames: the frustum kept",)
+        fit = f.box if family == "box" else f.round
+        if fit is None:
+            other = f.round if family == "box" else f.box
+            fit = other  # the other family's fit stands in only when this frame has no other
+        if fit is None:
+            out.append(_FrameResult(None, -1.0, f.reason or "no fit"))
+            continue
+        kind = None
+        if TRANSPARENT_KIND and clear and obs.kind is None and _kind_of(fit.primitive, obs) == "round":
+            kind = TRANSPARENT_KIND
+        r = _from_primitive(fit.primitive, obs, walls, box_capacity, kind=kind,
+                            quality=float(np.mean(fit.iou)), notes=f.notes)
+        if _implausible(r) and fit is not f.frustum and f.frustum is not None and family == "round":
+            # The profile of this frame's masks is not a container (a stem cut by a notch, a
+            # collapsed slice): the frustum fitted to the same masks stands, and says so.
+            alt = _from_primitive(f.frustum.primitive, obs, walls, box_capacity, kind=kind,
+                                  quality=float(np.mean(f.frustum.iou)),
+                                  notes=f.notes + (f"profile {_implausible(r)}: the frustum kept",))
+            if not _implausible(alt):
+                r = alt
+        out.append(r)
+    return out
 
 
 PLAUSIBLE_CAPACITY = (5e-6, 2e-2)
@@ -328,6 +593,12 @@ def _implausible(r: _FrameResult) -> str:
     return ""
 
 
+QUALITY_MARGIN = 0.1
+"""Frames whose silhouette fit's mean IoU is more than this below the best frame's are left out
+of the median (a frame whose masks took the forearm or lost half the container); chosen on dev
+sets 501/502 (depth masks)."""
+
+
 def _combine(name: str, results: list[_FrameResult], seconds: float) -> CapacityEstimate:
     for r in results:
         if not r.reason and (why := _implausible(r)):  # a fit that ran, checked
@@ -336,17 +607,37 @@ def _combine(name: str, results: list[_FrameResult], seconds: float) -> Capacity
     if not ok:
         reasons = sorted({r.reason for r in results if r.reason}) or ["no frame gave an estimate"]
         return CapacityEstimate(name, status="failed", reason="; ".join(reasons), seconds=seconds)
+    q = np.array([r.quality for r in ok])
+    notes = []
+    if np.isfinite(q).all() and len(ok) > 1:
+        good = q >= q.max() - QUALITY_MARGIN
+        if not good.all():
+            notes.append(f"{int((~good).sum())} of {len(ok)} frames left out (IoU {q.min():.2f} vs best {q.max():.2f})")
+        ok = [r for r, g in zip(ok, good) if g]
     caps = np.array([r.capacity for r in ok])
     med = float(np.median(caps))
     pick = ok[int(np.argmin(np.abs(caps - med)))]
-    spread = float(1.4826 * np.median(np.abs(caps - med))) if len(ok) > 1 else float("nan")
+    if len(ok) > 1:
+        spread = float(1.4826 * np.median(np.abs(caps - med)))
+    elif np.isfinite(pick.quality):
+        # One frame: the silhouette misfit as a relative uncertainty (a volume's error grows
+        # with the unexplained fraction of its silhouettes).
+        spread = float(med * 1.5 * (1.0 - pick.quality))
+        notes.append("uncertainty from one frame's misfit")
+    else:
+        spread = float("nan")
+    for r in ok:
+        notes.extend(r.notes)
+    failed = [r.reason for r in results if r.capacity <= 0 and r.reason]
+    if failed:
+        notes.append(f"{len(failed)} frame(s) failed: " + "; ".join(sorted(set(failed))))
     return CapacityEstimate(
         name, capacity=med,
         width_top=float(np.median([r.width_top for r in ok])),
         width_bottom=float(np.median([r.width_bottom for r in ok])),
         height=float(np.median([r.height for r in ok])),
-        uncertainty=spread, status="ok", reason="", primitive=pick.primitive, seconds=seconds,
-        kind=pick.kind, frames_used=len(ok),
+        uncertainty=spread, status="ok", reason="; ".join(dict.fromkeys(notes)), primitive=pick.primitive,
+        seconds=seconds, kind=pick.kind, frames_used=len(ok),
     )
 
 
@@ -375,7 +666,20 @@ def estimate_capacity(
         One entry per estimator, in the order asked. Each frame is fitted on its own and the
         median over frames kept, with its spread as the uncertainty; a frame that fails (empty
         masks, too few views, no points) is skipped, and an estimator with no frame left fails
-        with the frames' reasons.
+        with the frames' reasons. The silhouette estimators leave out frames whose fit explains
+        their masks clearly worse than the best frame's (:data:`QUALITY_MARGIN`).
+
+    Notes
+    -----
+    ``auto``, per frame: the LoDE start is placed by the pair of views that agrees best with all
+    the masks, and a view its start hardly overlaps (:data:`OUTLIER_START`) or the fitted
+    frustum explains far worse than the others (:data:`OUTLIER_VIEW`) is dropped (three views or
+    more; the reason says which); a frustum, a box (started from it) and a profile of revolution
+    (about the frustum's axis: kept when it shows a stem or fits clearly better) are fitted.
+    Over frames: one family, box or round, for the recording (the complexity-penalised misfit
+    summed over the well-explained frames), then the median of those frames' capacities.
+    Transparency is read from the data (:data:`TRANSPARENT_DEPTH`): a transparent container's
+    points are not used.
     """
     unknown = [e for e in estimators if e not in ESTIMATORS]
     if unknown:
@@ -384,22 +688,25 @@ def estimate_capacity(
     if walls:
         w.update(walls)
     out: dict[str, CapacityEstimate] = {}
+    frames = [_Frame(f) for f in observation.frames]
     for name in estimators:
         t0 = time.perf_counter()
-        results = []
         if not observation.frames:
             out[name] = CapacityEstimate(name, status="failed", reason="no frames")
             continue
-        for frame in observation.frames:
+        if name == "auto":
+            results = _auto(frames, observation, w, box_capacity)
+            out[name] = _combine(name, results, time.perf_counter() - t0)
+            continue
+        results = []
+        for frame, fd in zip(observation.frames, frames):
             try:
                 if name in ("lode", "lode_slices"):
-                    r = _lode_frame(frame, observation, name == "lode_slices")
+                    r = _lode_frame(fd, observation, name == "lode_slices")
                 elif name.endswith("_points"):
-                    r = _points_frame(frame, observation, name[: -len("_points")], w, box_capacity)
-                elif name.endswith("_silhouettes"):
-                    r = _silhouettes_frame(frame, observation, name[: -len("_silhouettes")], w, box_capacity)
+                    r = _points_frame(fd, observation, name[: -len("_points")], w, box_capacity)
                 else:
-                    r = _auto_frame(frame, observation, w, box_capacity)
+                    r = _silhouettes_frame(fd, observation, name[: -len("_silhouettes")], w, box_capacity)
             except (ValueError, np.linalg.LinAlgError) as e:  # a degenerate frame, reported
                 r = _FrameResult(None, -1.0, f"{type(e).__name__}: {e}")
             results.append(r)

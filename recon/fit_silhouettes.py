@@ -8,7 +8,9 @@ Conventions
   was found, else world ``z``); the fit tilts the axis away from it freely.
 - Residuals are pixels: each primitive's projected outline is sampled and looked up in the mask's
   signed distance field (outline to mask), and the mask's contour is measured against the
-  projected outline (mask to outline). Both directions together behave like an IoU and pin the
+  projected outline (mask to outline: how far each contour sample lies outside the polygon's
+  edge lines, exact inside and along the edges, a lower bound past a corner). Distance fields
+  are built at most 160 px a side (a larger mask reduced by an integer factor). Both directions together behave like an IoU and pin the
   extent a single view leaves free. A robust loss (``soft_l1`` with a few pixels of scale) lets
   a hand's notch in a silhouette pull only weakly.
 
@@ -43,6 +45,7 @@ __all__ = [
     "revolution_from_fit",
     "refine_extents",
     "silhouette_iou",
+    "initial_guess",
 ]
 
 Kind = Literal["cylinder", "frustum", "box", "revolution"]
@@ -62,8 +65,17 @@ class MaskField:
     mask: np.ndarray
     area: int
 
+    scale: float = 1.0
+
     @classmethod
-    def from_mask(cls, mask: np.ndarray, *, n_contour: int = 96) -> "MaskField":
+    def from_mask(cls, mask: np.ndarray, *, n_contour: int = 96, max_side: int | None = 160) -> "MaskField":
+        """Prepare ``mask``; ``max_side`` (pixels) caps the distance field's longer side.
+
+        A field bigger than that is computed on the mask reduced by an integer factor (pixel
+        areas averaged, then thresholded at half) and looked up scaled back: the fit samples
+        ~100 outline points per view, so a field finer than the mask's size / 160 adds cost,
+        not information (a 1280x720 mask's field is 4-9x cheaper to build).
+        """
         import cv2
 
         m = np.asarray(mask) != 0
@@ -75,38 +87,59 @@ class MaskField:
         v0, v1 = max(vs.min() - pad, 0), min(vs.max() + pad + 1, m.shape[0])
         u0, u1 = max(us.min() - pad, 0), min(us.max() + pad + 1, m.shape[1])
         sub = m[v0:v1, u0:u1].astype(np.uint8)
-        # Distances to the boundary between pixel centres: half a pixel either side of it.
-        d_out = cv2.distanceTransform(1 - sub, cv2.DIST_L2, 5)
-        d_in = cv2.distanceTransform(sub, cv2.DIST_L2, 5)
-        sdf = np.where(sub > 0, 0.5 - d_in, d_out - 0.5).astype(np.float64)
         contours, _ = cv2.findContours(sub, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         pts = np.vstack([c.reshape(-1, 2) for c in contours]).astype(np.float64)
         idx = np.linspace(0, len(pts), num=min(n_contour, len(pts)), endpoint=False).astype(int)
         contour = pts[idx] + [u0, v0]
-        return cls(sdf=sdf, origin=(int(u0), int(v0)), contour=contour, mask=m, area=int(m.sum()))
+        k = 1
+        if max_side is not None and size > max_side:
+            k = int(np.ceil(size / max_side))
+        if k > 1:
+            hh, ww = (sub.shape[0] // k) * k, (sub.shape[1] // k) * k
+            small = sub[:hh, :ww].reshape(hh // k, k, ww // k, k).mean(axis=(1, 3))
+            sub = (small >= 0.5).astype(np.uint8)
+        # Distances to the boundary between pixel centres: half a pixel either side of it.
+        d_out = cv2.distanceTransform(1 - sub, cv2.DIST_L2, 5)
+        d_in = cv2.distanceTransform(sub, cv2.DIST_L2, 5)
+        sdf = np.where(sub > 0, 0.5 - d_in, d_out - 0.5).astype(np.float64)
+        return cls(sdf=sdf, origin=(int(u0), int(v0)), contour=contour, mask=m, area=int(m.sum()),
+                   scale=float(k))
 
     def lookup(self, uv: np.ndarray) -> np.ndarray:
         """Signed distance (pixels, > 0 outside) at image points ``(n, 2)``, bilinear."""
-        from scipy.ndimage import map_coordinates
-
-        u = uv[:, 0] - self.origin[0]
-        v = uv[:, 1] - self.origin[1]
+        k = self.scale
+        # A reduced pixel k covers full pixels [k i, k i + k): its centre is at k i + (k - 1) / 2.
+        u = (uv[:, 0] - (self.origin[0] + (k - 1) / 2)) / k
+        v = (uv[:, 1] - (self.origin[1] + (k - 1) / 2)) / k
         h, w = self.sdf.shape
         uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
-        d = map_coordinates(self.sdf, [vc, uc], order=1, mode="nearest")
-        return d + np.hypot(u - uc, v - vc)
+        if h < 2 or w < 2:
+            from scipy.ndimage import map_coordinates
+
+            d = map_coordinates(self.sdf, [vc, uc], order=1, mode="nearest")
+        else:
+            # Bilinear by hand: map_coordinates' set-up costs more than the interpolation here.
+            j0 = np.minimum(uc.astype(np.intp), w - 2)
+            i0 = np.minimum(vc.astype(np.intp), h - 2)
+            fu, fv = uc - j0, vc - i0
+            f = self.sdf
+            top = f[i0, j0] + fu * (f[i0, j0 + 1] - f[i0, j0])
+            bot = f[i0 + 1, j0] + fu * (f[i0 + 1, j0 + 1] - f[i0 + 1, j0])
+            d = top + fv * (bot - top)
+        return (d + np.hypot(u - uc, v - vc)) * k
 
 
 def _resample_polygon(poly: np.ndarray, n: int) -> np.ndarray:
-    closed = np.vstack([poly, poly[:1]])
-    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    closed = np.concatenate([poly, poly[:1]])
+    step = closed[1:] - closed[:-1]
+    seg = np.hypot(step[:, 0], step[:, 1])
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     if cum[-1] <= 0:
         return np.repeat(poly[:1], n, axis=0)
-    s = np.linspace(0.0, cum[-1], n, endpoint=False)
+    s = np.arange(n) * (cum[-1] / n)
     i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
     f = (s - cum[i]) / np.where(seg[i] > 0, seg[i], 1.0)
-    return closed[i] + f[:, None] * (closed[i + 1] - closed[i])
+    return closed[i] + f[:, None] * step[i]
 
 
 def _signed_distance_to_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -121,6 +154,29 @@ def _signed_distance_to_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarr
     area = np.sum(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1])
     inside = np.all(cross * np.sign(area) >= 0, axis=1)
     return np.where(inside, -d, d)
+
+
+def _outside_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """How far (pixels, >= 0) points ``(n, 2)`` lie outside a convex polygon ``(k, 2)``.
+
+    The largest signed distance to the polygon's edge lines: exact inside and along the edges,
+    a lower bound (the distance to the nearer edge line) beyond a corner; one matrix product
+    instead of the point-to-segment distances of :func:`_signed_distance_to_convex`.
+    """
+    a = poly
+    nxt = np.concatenate([poly[1:], poly[:1]])
+    e = nxt - a
+    area = np.sum(a[:, 0] * nxt[:, 1] - nxt[:, 0] * a[:, 1])
+    # Outward normals: for a counter-clockwise polygon (positive area) the edge turned right.
+    sgn = 1.0 if area >= 0 else -1.0
+    nx, ny = sgn * e[:, 1], -sgn * e[:, 0]
+    norm = np.hypot(nx, ny)
+    good = norm > 1e-9
+    if not good.any():
+        return np.hypot(points[:, 0] - poly[0, 0], points[:, 1] - poly[0, 1])
+    nx, ny, norm, a = nx[good] / norm[good], ny[good] / norm[good], norm[good], a[good]
+    d = np.outer(points[:, 0], nx) + np.outer(points[:, 1], ny) - (a[:, 0] * nx + a[:, 1] * ny)
+    return np.maximum(d.max(axis=1), 0.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,7 +264,7 @@ def _residuals(prim: Primitive, cameras, fields, n_outline: int, segments: int) 
         out.append(f.lookup(samples) / (scale * np.sqrt(n_outline)))
         # The mask must lie inside the outline; mask contour inside it is no error: that is
         # where a hand (or the image border) cuts the visible silhouette.
-        d = np.maximum(_signed_distance_to_convex(f.contour, poly), 0.0)
+        d = _outside_convex(f.contour, poly)
         out.append(d / (scale * np.sqrt(len(f.contour))))
     return np.concatenate(out)
 
@@ -228,10 +284,8 @@ def silhouette_iou(prim: Primitive, cameras: Sequence[Camera], masks: Sequence[n
     return np.array(out)
 
 
-def _initial_guess(cameras, masks, up) -> Frustum | None:
-    """A frustum from LoDE on the two views that see the most of the container."""
-    order = np.argsort([-np.count_nonzero(m) for m in masks])[:2]
-    res = lode([cameras[i] for i in order], [masks[i] for i in order])
+def _lode_start(cameras, masks, pair, up) -> Frustum | None:
+    res = lode([cameras[i] for i in pair], [masks[i] for i in pair])
     if res.status != "ok":
         return None
     r = res.radii[res.converged]
@@ -239,8 +293,54 @@ def _initial_guess(cameras, masks, up) -> Frustum | None:
     h = max(res.height - 0.02, 0.02)
     z0 = res.z_bottom + 0.01
     rm = float(np.median(r))
+    if not (np.isfinite(rm) and rm > 0 and np.all(np.isfinite(res.centroid))):
+        return None
     base = np.array([res.centroid[0], res.centroid[1], z0])
     return Frustum(rm, rm, h, pose=pose_from_axis(base, up))
+
+
+def initial_guess(cameras: Sequence[Camera], masks: Sequence[np.ndarray], up: np.ndarray | None = None,
+                  *, min_iou: float = 0.3) -> tuple[Frustum | None, np.ndarray]:
+    """A frustum from LoDE on a pair of views, and its IoU with every view's mask.
+
+    The pair is the two views with the largest masks, unless that start leaves a view below
+    ``min_iou``: then every pair is tried and the start whose median IoU over all the views is
+    highest is kept (a mask that shows something else, the forearm or another object, must not
+    place the start; with three or more views the others outvote it).
+
+    Returns
+    -------
+    start : Frustum or None
+        None when LoDE finds no circle in any pair.
+    iou : (m,) float
+        The start's IoU with each mask (zeros without a start).
+    """
+    from itertools import combinations
+
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float) / np.linalg.norm(up)
+    m = len(masks)
+    order = [int(i) for i in np.argsort([-np.count_nonzero(mk) for mk in masks])]
+    first = tuple(order[:2])
+    pairs = [first] + [p for p in combinations(range(m), 2) if set(p) != set(first)][:5]
+    best, best_iou, best_score = None, np.zeros(m), -1.0
+    for k, pair in enumerate(pairs):
+        start = _lode_start(cameras, masks, pair, up)
+        if start is None:
+            continue
+        try:
+            iou = silhouette_iou(start, cameras, masks)
+        except ValueError:
+            continue
+        score = float(np.median(iou)) if m >= 3 else float(np.mean(iou))
+        if score > best_score:
+            best, best_iou, best_score = start, iou, score
+        if k == 0 and (m < 3 or iou.min() >= min_iou):
+            break
+    return best, best_iou
+
+
+def _initial_guess(cameras, masks, up) -> Frustum | None:
+    return initial_guess(cameras, masks, up)[0]
 
 
 def fit_silhouettes(
@@ -254,6 +354,13 @@ def fit_silhouettes(
     segments: int = 32,
     f_scale: float = 1.5,
     max_nfev: int = 20,
+    fields: Sequence[MaskField] | None = None,
+    points: np.ndarray | None = None,
+    point_scale: float = 0.004,
+    point_weight: float = 1.0,
+    max_points: int = 200,
+    loss: Literal["soft_l1", "cauchy", "arctan", "huber", "linear"] = "soft_l1",
+    box_starts: int = 2,
 ) -> SilhouetteFit:
     """Fit a primitive's pose and dimensions to the masks of two or more views.
 
@@ -277,6 +384,21 @@ def fit_silhouettes(
         Pixels: the soft-L1 scale beyond which residuals count linearly.
     max_nfev : int
         Cap on residual evaluations of each least-squares run (per start).
+    fields : sequence of m MaskField, optional
+        The masks already prepared (:meth:`MaskField.from_mask`), to share them between fits.
+    points : (n, 3) float, optional
+        Depth points on the container (world m): their distance to the primitive's surface
+        (:func:`recon.fit_points.point_residuals`) joins the objective, ``point_scale`` metres
+        counting as one (40-pixel-normalised) pixel of one view, the whole term weighted like
+        ``point_weight`` views; the same soft-L1 loss makes the hand's and the background's
+        points pull only weakly. Leave them out for transparent containers.
+    max_points : int
+        Points used (a fixed random subset beyond it).
+    box_starts : int
+        A box is started at six yaws and the ``box_starts`` lowest-cost starts are refined.
+    loss : {"soft_l1", "cauchy", "arctan", "huber", "linear"}
+        ``scipy.optimize.least_squares``' robust loss (``cauchy`` and ``arctan`` let a mask's
+        large excess, a forearm, pull less than ``soft_l1``'s linear tail).
 
     Returns
     -------
@@ -294,18 +416,34 @@ def fit_silhouettes(
         return _failed(kind, f"need masks in two views, have {len(keep)} non-empty (>= 20 px)")
     cameras, masks = [cameras[i] for i in keep], [masks[i] for i in keep]
     up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float) / np.linalg.norm(up)
-    fields = [MaskField.from_mask(m) for m in masks]
+    fields = [MaskField.from_mask(m) for m in masks] if fields is None else [fields[i] for i in keep]
     if init is None:
         init = _initial_guess(cameras, masks, up)
         if init is None:
             return _failed(kind, "no start: LoDE found no circle inside the masks")
     base_kind = "frustum" if kind == "revolution" else kind
     model = _Model(base_kind, up)
-    n_res = sum(n_outline + len(f.contour) for f in fields)
+    pts = None
+    if points is not None:
+        from .fit_points import point_residuals
+
+        pts = np.asarray(points, float).reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) > max_points:
+            pts = pts[np.random.default_rng(0).choice(len(pts), max_points, replace=False)]
+        if len(pts) < 10:
+            pts = None
+    n_pts = 0 if pts is None else len(pts)
+    n_res = sum(n_outline + len(f.contour) for f in fields) + n_pts
+    # Point residuals normalised like one view's outline samples (sum of squares = mean).
+    w_pts = point_weight / (point_scale * np.sqrt(max(n_pts, 1)))
 
     def fun(p):
         try:
-            r = _residuals(model.build(p), cameras, fields, n_outline, segments)
+            prim = model.build(p)
+            r = _residuals(prim, cameras, fields, n_outline, segments)
+            if pts is not None:
+                r = np.concatenate([r, point_residuals(prim, pts) * w_pts])
         except ValueError:  # behind a camera, or a degenerate size
             return np.full(n_res + 1, 1e3)
         # One soft prior: no side of a box under a fifth of its longest (boxes are not plates;
@@ -318,23 +456,24 @@ def fit_silhouettes(
     starts = [model.vector(init)]
     if base_kind == "box":
         # Square starts at six yaws (a box's yaw is its only ambiguity beyond a quarter turn);
-        # rank them by their starting cost and refine the best two.
+        # rank them by their starting cost and refine the best ``box_starts``.
         w0 = max(init.width_top, init.width_bottom)
         sq = Box(w0, 0.7 * w0, init.height, pose=np.array(init.pose))
         starts = [model.vector(sq, yaw) for yaw in np.linspace(0, np.pi, 6, endpoint=False)]
         costs = [np.sum(np.minimum(np.abs(fun(s)), 50.0)) for s in starts]
-        starts = [starts[i] for i in np.argsort(costs)[:2]]
+        starts = [starts[i] for i in np.argsort(costs)[: max(1, box_starts)]]
     best = None
     for p0 in starts:
-        sol = least_squares(fun, p0, loss="soft_l1", f_scale=f_scale / np.sqrt(n_outline),
+        sol = least_squares(fun, p0, loss=loss, f_scale=f_scale / np.sqrt(n_outline),
                             diff_step=1e-4, max_nfev=max_nfev, x_scale="jac")
         if best is None or sol.cost < best.cost:
             best = sol
     prim = model.build(best.x)
     r = fun(best.x)[:-1]
+    r = r[: len(r) - n_pts]
     rms = float(np.sqrt(np.mean((r * np.sqrt(n_outline)) ** 2)))
     if kind == "revolution":
-        prim = _revolution_around(cameras, masks, prim)
+        prim = _revolution_around(cameras, masks, prim, fields)
         if prim is None:
             return _failed(kind, "no slice circle fits inside the masks along the fitted axis")
     iou = silhouette_iou(prim, cameras, masks)
@@ -342,8 +481,8 @@ def fit_silhouettes(
     return SilhouetteFit(kind, prim, "ok", "", rms=rms, iou=iou, n_params=n_params)
 
 
-def _revolution_around(cameras, masks, frustum: Primitive) -> Revolution | None:
-    prof = revolution_profile(cameras, masks, frustum)
+def _revolution_around(cameras, masks, frustum: Primitive, fields=None) -> Revolution | None:
+    prof = revolution_profile(cameras, masks, frustum, fields=fields)
     if prof is None:
         return None
     # A frustum misplaces the ends of a non-convex body (a stem, a foot): move them to where
@@ -354,20 +493,21 @@ def _revolution_around(cameras, masks, frustum: Primitive) -> Revolution | None:
         z0, z1 = span
         moved = pose_from_axis(prof.base_center + z0 * prof.axis, prof.axis)
         guide = Frustum(prof.width_bottom / 2, prof.width_top / 2, z1 - z0, pose=moved)
-        again = revolution_profile(cameras, masks, guide, r_max=0.8 * prof.max_width)
+        again = revolution_profile(cameras, masks, guide, r_max=0.8 * prof.max_width, fields=fields)
         if again is not None:
             prof = again
     return prof
 
 
 def revolution_from_fit(cameras: Sequence[Camera], masks: Sequence[np.ndarray],
-                        fit: SilhouetteFit) -> SilhouetteFit:
+                        fit: SilhouetteFit, *, fields: Sequence[MaskField] | None = None) -> SilhouetteFit:
     """The profile of revolution about an existing (frustum) silhouette fit, without refitting."""
     if fit.status != "ok" or fit.primitive is None:
         return _failed("revolution", fit.reason or "no fit to start from")
     keep = [i for i, m in enumerate(masks) if np.count_nonzero(m) >= 20]
     cameras, masks = [cameras[i] for i in keep], [np.asarray(masks[i]) != 0 for i in keep]
-    prim = _revolution_around(cameras, masks, fit.primitive)
+    fields = None if fields is None else [fields[i] for i in keep]
+    prim = _revolution_around(cameras, masks, fit.primitive, fields)
     if prim is None:
         return _failed("revolution", "no slice circle fits inside the masks along the fitted axis")
     return SilhouetteFit("revolution", prim, "ok", "", rms=fit.rms,
@@ -385,6 +525,7 @@ def revolution_profile(
     notch: float = 0.85,
     stem_ratio: float = 0.35,
     r_max: float | None = None,
+    fields: Sequence[MaskField] | None = None,
 ) -> Revolution | None:
     """Per-height inscribed radii along the axis of ``around``: a profile of revolution.
 
@@ -407,6 +548,8 @@ def revolution_profile(
         profile's ``stem_height`` is where the bowl begins.
     r_max : float, optional
         Largest radius scanned, m (default 0.8 x the widest width of ``around``).
+    fields : sequence of m MaskField, optional
+        The masks already prepared.
 
     Returns
     -------
@@ -423,8 +566,9 @@ def revolution_profile(
     T = pose_from_axis(base, axis)
     ring = np.cos(angles)[:, None] * T[:3, 0] + np.sin(angles)[:, None] * T[:3, 1]  # (A, 3)
     bounds = []
-    for cam, m in zip(cameras, masks):
-        f = MaskField.from_mask(m)
+    if fields is None:
+        fields = [MaskField.from_mask(m) for m in masks]
+    for cam, f in zip(cameras, fields):
         pts = centers[:, None, None, :] + radii[None, :, None, None] * ring[None, None]  # (H,R,A,3)
         uv = _project(cam, pts).reshape(-1, 2)
         d = f.lookup(np.nan_to_num(uv, nan=-1e6)).reshape(len(s), len(radii), len(angles))

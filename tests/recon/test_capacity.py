@@ -124,3 +124,76 @@ def test_a_degenerate_fit_is_a_failure_not_a_tiny_capacity():
     for name, r in res.items():
         assert r.status == "failed" and r.capacity == -1.0, (name, r.capacity)
         assert "implausible fit" in r.reason, r.reason
+
+
+def test_a_view_whose_mask_shows_something_else_is_dropped():
+    # View c1's mask is another object beside the cup (a mask that took the wrong region):
+    # auto leaves that view out, says so, and still finds the cup.
+    obs = _observation(CUP, frames=1)
+    f = obs.frames[0]
+    cams = f.cameras
+    wrong = Box(0.05, 0.05, 0.25, pose=pose_from_axis(np.array([0.12, 0.05, 0.0]), [0, 0, 1.0]))
+    masks = dict(f.masks)
+    masks["c1"] = wrong.silhouette(cams["c1"])
+    res = estimate_capacity(CapacityObservation.single(cams, masks))["auto"]
+    assert res.status == "ok", res.reason
+    assert "view c1 dropped" in res.reason
+    wall, bottom = DEFAULT_WALLS["round"]
+    assert res.capacity == pytest.approx(CUP.capacity(wall=wall, bottom=bottom), rel=0.12)
+
+
+def test_a_frame_with_a_bad_mask_is_left_out_and_the_spread_is_kept():
+    obs = _observation(CUP, frames=3)
+    frames = list(obs.frames)
+    # Frame 1's masks took the forearm too (a band beside the cup in every view): that frame
+    # fits worse than the others and is left out.
+    cut = {}
+    for v, m in frames[1].masks.items():
+        m = m.copy()
+        rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        h, w = rows[-1] - rows[0], cols[-1] - cols[0]
+        top = rows[0] + h // 3
+        m[top : top + h // 3, cols[-1] : min(cols[-1] + 2 * w, m.shape[1])] = True
+        cut[v] = m
+    frames[1] = FrameObservation(frames[1].cameras, cut)
+    res = estimate_capacity(CapacityObservation(tuple(frames)))["auto"]
+    assert res.status == "ok", res.reason
+    # Left out by its misfit, or failed as implausible: either way, said, and not in the median.
+    assert res.frames_used == 2 and ("left out" in res.reason or "failed" in res.reason), res.reason
+    wall, bottom = DEFAULT_WALLS["round"]
+    assert res.capacity == pytest.approx(CUP.capacity(wall=wall, bottom=bottom), rel=0.08)
+    assert np.isfinite(res.uncertainty) and res.uncertainty >= 0
+
+
+def test_one_frame_still_has_an_uncertainty():
+    res = estimate_capacity(_observation(BOX))["auto"]
+    assert res.status == "ok" and res.frames_used == 1
+    assert np.isfinite(res.uncertainty) and 0 <= res.uncertainty < 0.3 * res.capacity
+
+
+def test_depth_points_join_the_silhouette_objective():
+    # fit_silhouettes(points=...) adds the points' distance to the surface: a box fit with its
+    # visible faces' points stays on them (auto leaves this off by default, USE_POINTS).
+    from recon.fit_points import point_residuals
+    from recon.fit_silhouettes import fit_silhouettes
+
+    cams = _rig()
+    masks = [BOX.silhouette(c, segments=128) for c in cams]
+    pts, _ = _visible_surface_points(BOX, cams)
+    start = Frustum(0.05, 0.05, 0.18, pose=pose_from_axis(np.array([0.0, 0.01, 0.04]), [0, 0, 1.0]))
+    fit = fit_silhouettes(cams, masks, kind="box", init=start, points=pts)
+    assert fit.status == "ok", fit.reason
+    assert fit.primitive.outer_volume == pytest.approx(BOX.outer_volume, rel=0.06)
+    assert np.median(np.abs(point_residuals(fit.primitive, pts))) < 0.003
+    # Points far off the masks' box pull the fit away: the term is really in the objective.
+    off = fit_silhouettes(cams, masks, kind="box", init=start, points=pts + [0.02, -0.02, 0.0], point_weight=20.0)
+    assert off.status == "ok"
+    assert np.linalg.norm(off.primitive.base_center[:2] - fit.primitive.base_center[:2]) > 0.004
+
+
+def test_shared_fits_give_the_same_answer_as_separate_calls():
+    obs = _observation(CUP)
+    together = estimate_capacity(obs, estimators=["frustum_silhouettes", "revolution_silhouettes", "auto"])
+    for name in together:
+        alone = estimate_capacity(obs, estimators=[name])[name]
+        assert alone.capacity == pytest.approx(together[name].capacity, rel=1e-9), name

@@ -150,3 +150,30 @@ def test_silhouette_fit_on_the_real_lode_pair():
     p = fit.primitive
     assert p.height == pytest.approx(0.295, rel=0.05)
     assert p.max_width == pytest.approx(0.0771, rel=0.05)
+
+
+def test_outside_convex_is_exact_inside_and_a_lower_bound_outside():
+    from recon.fit_silhouettes import _outside_convex, _signed_distance_to_convex
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(40, 2)) * 10
+    poly = cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(float)
+    q = rng.normal(size=(400, 2)) * 15
+    for pp in (poly, poly[::-1]):
+        exact = np.maximum(_signed_distance_to_convex(q, pp), 0.0)
+        fast = _outside_convex(q, pp)
+        assert np.array_equal(fast > 1e-9, exact > 1e-9)
+        assert np.all(fast <= exact + 1e-9)
+        assert np.corrcoef(fast, exact)[0, 1] > 0.99
+
+
+def test_reduced_mask_field_matches_the_full_one():
+    from recon.fit_silhouettes import MaskField
+
+    m = np.zeros((720, 1280), bool)
+    cv2.circle(m.view(np.uint8), (640, 360), 150, 1, -1)
+    full = MaskField.from_mask(m, max_side=None)
+    small = MaskField.from_mask(m)
+    assert small.scale > 1 and full.scale == 1
+    uv = np.random.default_rng(0).uniform([400, 100], [880, 620], size=(2000, 2))
+    assert np.abs(full.lookup(uv) - small.lookup(uv)).max() < 0.75 * small.scale
