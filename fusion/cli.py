@@ -16,6 +16,7 @@ from .export_command import Export
 from .estimate import Estimate, Score
 from .viewer import View
 from .fuse_command import Fuse
+from .fit_command import Compare, Fit
 
 __all__ = ["Info", "Synth", "Demo", "main", "describe_recording"]
 
@@ -62,6 +63,18 @@ def describe_recording(rec: Recording, *, check: bool = True) -> tuple[list[str]
                         valid = np.isfinite(first)
                         if valid.any():
                             detail += f" {np.nanmin(first):.2f}-{np.nanmax(first):.2f} m"
+                        else:
+                            problems.append(f"{view} depth: no valid depth in frame 0 (all zeros) ({src.path})")
+                        # depth is registered to the rgb imager: another size cannot be
+                        rgb = rec.sources.get(view, {}).get("rgb")
+                        try:
+                            rgb_size = rgb.size if rgb is not None else None
+                        except RecordingError:
+                            rgb_size = None
+                        if rgb_size is not None and rgb_size != (w, h):
+                            problems.append(f"{view} depth: frames of {w}x{h} beside rgb frames of "
+                                            f"{rgb_size[0]}x{rgb_size[1]}; depth must be registered to the rgb "
+                                            f"imager ({src.path})")
             except RecordingError as e:
                 detail = f"{stream} BROKEN"
                 problems.append(f"{view} {stream}: {e.reason} ({e.path})")
@@ -209,8 +222,22 @@ class Synth:
         if self.n < 1:
             print("error: --n must be >= 1", file=sys.stderr)
             return 2
+        if self.calib is not None and not self.calib.is_dir():
+            print(f"error: --calib {self.calib}: folder not found", file=sys.stderr)
+            return 2
         config = SynthConfig(**{f.name: getattr(self, f.name) for f in fields(SynthConfig) if hasattr(self, f.name)})
-        rows = synthesize_recordings(self.out, config, workers=self.workers)
+        from calib.calibfile import CalibrationFileError
+
+        try:
+            rows = synthesize_recordings(self.out, config, workers=self.workers)
+        except CalibrationFileError as e:
+            print(f"error: --calib {self.calib}: {e}; nothing written", file=sys.stderr)
+            return 2
+        except FileNotFoundError as e:  # load_rig: a folder without c1..c4 pickles
+            if self.calib is None:
+                raise
+            print(f"error: --calib {e}", file=sys.stderr)
+            return 2
         print(f"wrote {len(rows)} recording(s) to {self.out} (annotation.csv, ground truth in {self.out / '_gt'})")
         return 0
 
@@ -241,13 +268,33 @@ Command = Union[
     Annotated[Score, tyro.conf.subcommand("score")],
     Annotated[View, tyro.conf.subcommand("view")],
     Annotated[Fuse, tyro.conf.subcommand("fuse")],
+    Annotated[Fit, tyro.conf.subcommand("fit")],
+    Annotated[Compare, tyro.conf.subcommand("compare")],
 ]
 
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of the ``fillmass`` console script."""
     cmd = tyro.cli(Command, args=args, prog="fillmass", description="fillmass: container capacity, filling type, level and mass (CORSMAL).")
-    return cmd.run()
+    try:
+        return cmd.run()
+    except Exception as e:  # noqa: BLE001 - the last resort: every known bad input has its own message
+        import os
+
+        if os.environ.get(DEBUG_ENV):
+            raise
+        inner = getattr(cmd, "command", cmd)  # fillmass audio train|eval|predict
+        name = type(cmd).__name__.lower()
+        if inner is not cmd:
+            name = "audio " + type(inner).__name__.removeprefix("Audio").lower()
+        inputs = ", ".join(str(getattr(inner, f)) for f in ("root", "submission") if getattr(inner, f, None) is not None)
+        print(f"error: fillmass {name}{f' {inputs}' if inputs else ''}: unexpected {type(e).__name__}: {e} "
+              f"(a bug: please report it; {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
+        return 3
+
+
+DEBUG_ENV = "FILLMASS_DEBUG"
+"""Set (to anything) to get the traceback of an unexpected error instead of its one-line report."""
 
 
 if __name__ == "__main__":

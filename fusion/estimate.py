@@ -22,12 +22,14 @@ class Estimate:
     root: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="ROOT")]
     """CCM root (a 2021 split folder or a 2020 root)."""
     out: Path = Path("submission.csv")
-    """Submission CSV (the 20 official columns; -1 where not estimated)."""
+    """Submission CSV (the 20 official columns; -1 where not estimated). Execution time is in ms,
+    per recording: the unit of the official toolkit (its README, "Execution time [ms]", and
+    randgen.py), which the evaluation reads; issue 13 said seconds, the toolkit decides."""
     estimators: tuple[str, ...] = ("auto",)
     """Capacity estimators (recon.capacity); the first that succeeds fills the CSV."""
     masks: Literal["depth", "given", "maskrcnn"] = "depth"
     """Container masks for the capacity."""
-    frames: tuple[int, ...] = (0,)
+    frames: tuple[int, ...] = (0, 1, 2)
     """Frames the capacity is estimated on (each fitted alone, the median kept)."""
     mask_dir: Path | None = None
     """For --masks given: <mask-dir>/<id>/masks/<view>_rgb_visible_NNNN.png (a synthetic set's _gt)."""
@@ -50,7 +52,8 @@ class Estimate:
     report: Path | None = None
     """Per-recording statuses and timings, JSON (default OUT.report.json)."""
     threads: int = 1
-    """Torch threads inside one recording."""
+    """Threads of every pool (torch, OpenCV, BLAS, OpenMP) inside one recording, the same serially
+    and in each worker (results alike, no oversubscription); parallelise with --workers."""
     progress: bool = True
     """Show a progress bar (recordings done, rate, time left)."""
 
@@ -99,14 +102,19 @@ class Score:
 
         try:
             sub = read_submission(self.submission)
-            ann = read_annotations(self.annotation)
+            # the columns the scores read: without them every score would silently be 0
+            ann = read_annotations(self.annotation, required=("filling type", "filling level", "container capacity"))
             report = score_submission(sub, ann)
         except (SubmissionError, RecordingError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         print(format_score_table(report))
         out = self.out or self.submission.with_name(self.submission.stem + ".scores.json")
-        write_score_json(out, report)
+        try:
+            write_score_json(out, report)
+        except OSError as e:
+            print(f"error: cannot write {out} ({e.strerror or e}); nothing written", file=sys.stderr)
+            return 2
         print(f"wrote {out}")
         return 0
 
@@ -118,7 +126,9 @@ DEMO_ESTIMATORS: tuple[str, ...] = ("auto", "lode", "frustum_silhouettes", "revo
 def run_demo(root: Path, out: Path, *, model: Path | None = None, estimators: tuple[str, ...] = DEMO_ESTIMATORS,
              progress: bool = True) -> int:
     """The whole pipeline on a sample root: a table per recording against its annotation, the
-    scores, and in ``out``: the submission CSV, ``report.md`` and the fitted meshes."""
+    scores, and in ``out``: the submission CSV, ``report.md``, the comparison report of the
+    capacity estimators (``comparison.md`` / ``.csv`` / ``*.png``, ``estimates.csv``: from the
+    pipeline's own per-estimator results) and the fitted meshes."""
     from .ccm import read_annotations
     from .mass import FILLING_LEVELS, FILLING_TYPES
     from .pipeline import PipelineConfig, PipelineError, run_pipeline, write_report
@@ -168,9 +178,26 @@ def run_demo(root: Path, out: Path, *, model: Path | None = None, estimators: tu
         print("\nscores (3 recordings: an illustration, not an accuracy):\n" + table)
         write_score_json(out / "scores.json", scores)
         report_lines += ["## Scores", "", "```", table, "```", ""]
+    # the comparison report from the estimates the pipeline already made: no estimator runs twice
+    from .compare import format_comparison_table, write_results_comparison
+
+    gt_dir = root / "_gt"
+    comp, compared = write_results_comparison(
+        out, rep.results, truth, estimators=tuple(estimators), gt_dir=gt_dir if gt_dir.is_dir() else None,
+        title="fillmass demo: capacity estimators compared",
+        about=[f"Root: `{root}`, {len(rep.results)} recording(s); the pipeline's estimates ({config.masks} masks, "
+               f"frames {list(config.frames)}); {len(rep.results)} recordings: an illustration, not an accuracy."])
+    if comp is not None:
+        cmp_table = format_comparison_table(comp)
+        print(f"\ncapacity estimators compared (kinds from {'_gt' if gt_dir.is_dir() else 'the container ids'}, "
+              "for grouping only):\n" + cmp_table)
+        report_lines += ["## Capacity estimators", "", cmp_table, "",
+                         "Per kind, and the plots: [comparison.md](comparison.md).", ""]
     meshes = _write_meshes(rep, out / "meshes")
     (out / "report.md").write_text("\n".join(report_lines) + "\n")
-    print(f"\nwrote {sub}, {out / 'report.md'}, {out / 'scores.json'} and {len(meshes)} mesh(es) in {out / 'meshes'}")
+    print(f"\nwrote {sub}, {out / 'report.md'}, {out / 'scores.json'}, "
+          + ", ".join(str(p) for p in compared.values())
+          + f" and {len(meshes)} mesh(es) in {out / 'meshes'}")
     print(f"open the viewer on it: fillmass view {root} --results {sub.with_name(sub.name + '.cache')}")
     return 0
 
