@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Audio", "AudioFileError", "read_audio", "write_audio", "mix_down"]
+__all__ = ["Audio", "AudioFileError", "read_audio", "write_audio", "mix_down", "MAX_AUDIO_SECONDS"]
 
 
 class AudioFileError(ValueError):
@@ -72,13 +72,23 @@ def mix_down(samples: np.ndarray) -> np.ndarray:
     return s @ np.full(s.shape[1], 1 / s.shape[1], np.float32)
 
 
-def read_audio(path: str | Path) -> Audio:
+MAX_AUDIO_SECONDS = 180.0
+"""Longest clip :func:`read_audio` reads (CCM recordings last 10-60 s): a longer file is refused
+from its header, before its samples are decoded (10 minutes of 8-channel audio are 850 MB as
+float32)."""
+
+MAX_AUDIO_SAMPLES = int(MAX_AUDIO_SECONDS * 96_000 * 8)
+"""Most samples (frames x channels) :func:`read_audio` decodes, whatever the rate."""
+
+
+def read_audio(path: str | Path, *, max_seconds: float = MAX_AUDIO_SECONDS) -> Audio:
     """Read a sound file (WAV, FLAC, ... anything libsndfile reads).
 
     Raises
     ------
     AudioFileError
-        If the file is missing, unreadable or holds no samples.
+        If the file is missing, unreadable, holds no samples, lasts longer than ``max_seconds``
+        (checked in its header, nothing decoded) or holds non-finite samples.
     """
     import soundfile as sf
 
@@ -86,11 +96,22 @@ def read_audio(path: str | Path) -> Audio:
     if not path.is_file():
         raise AudioFileError(path, "file not found")
     try:
+        info = sf.info(str(path))
+    except Exception as e:  # libsndfile raises its own error types and RuntimeError
+        raise AudioFileError(path, f"not a readable sound file ({e})") from e
+    if info.samplerate > 0 and info.frames > 0:
+        seconds = info.frames / info.samplerate
+        if seconds > max_seconds or info.frames * max(info.channels, 1) > MAX_AUDIO_SAMPLES:
+            raise AudioFileError(path, f"lasts {seconds:.0f} s ({info.channels} channels, {info.samplerate} Hz), "
+                                       f"more than the {max_seconds:.0f} s a recording here may last: refused, not read")
+    try:
         data, rate = sf.read(str(path), dtype="float32", always_2d=True)
     except Exception as e:  # libsndfile raises its own error types and RuntimeError
         raise AudioFileError(path, f"not a readable sound file ({e})") from e
     if data.shape[0] == 0:
         raise AudioFileError(path, "holds no samples")
+    if not np.isfinite(data).all():
+        raise AudioFileError(path, f"holds {int((~np.isfinite(data)).sum())} non-finite samples (NaN or inf)")
     return Audio(samples=data, rate=int(rate))
 
 

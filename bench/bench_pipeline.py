@@ -1,5 +1,6 @@
 """Pipeline benchmarks: the filling mass from class probabilities (argmax vs expectation, per
-density table), and batches serial vs on a local Dask cluster, with the time projected for CCM.
+density table); where a recording's time goes, stage by stage; batches serial vs on a local Dask
+cluster, with the time projected for CCM.
 
     python bench/bench_pipeline.py mass OOF.csv --annotation ANNOTATION.csv
         OOF.csv: out-of-fold predictions of `fillmass audio eval ROOT --out DIR` (DIR/oof.csv),
@@ -7,17 +8,31 @@ density table), and batches serial vs on a local Dask cluster, with the time pro
         matched to the annotation by container, scenario, background, light, type and level, and
         the mass computed with the annotated capacity, so that only the audio's part is measured.
 
+    python bench/bench_pipeline.py stages ROOT [--n N] [--workers 2]
+        `run_pipeline` on ROOT (a fresh cache) with every stage of a recording timed (wall and
+        CPU seconds, exclusive of the timed stages it calls), serially or on a local cluster of
+        --workers processes; prints the table per recording and the peak RSS of each process.
+
     python bench/bench_pipeline.py batch OUT --n 48 [--scale 1.0] [--calib DIR] [--workers 2]
-        Synthesises OUT/set (half the recordings on the built-in rig, half on --calib's), runs
-        `fillmass estimate` serially and with --workers, checks the CSVs agree, scores them,
-        measures the mass methods on it, and projects the time of CCM's 1,140 recordings.
+        Synthesises OUT/set (half the recordings on the built-in rig, seed --seed, half on
+        --calib's, seed --seed + 1) unless it exists (or --root names a set), runs the pipeline
+        serially and with --workers, checks the CSVs agree, prints both stage tables, scores
+        the serial CSV, measures the mass methods on it, and projects the time of CCM's 1,140
+        recordings.
+
+Times are this machine's (2 cores, shared with other jobs: the load average is printed with
+each table); the CPU seconds are the process's own and do not grow with the load.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import functools
+import os
+import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -80,77 +95,320 @@ def bench_mass(oof: Path, annotation: Path) -> int:
     return 0
 
 
-def _run(cmd: list[str]) -> float:
-    import subprocess
+# --------------------------------------------------------------------------------------------
+# Where a recording's time goes
+
+
+STAGES: tuple[tuple[str, str, str], ...] = (
+    # (module, attribute, stage); a stage's time excludes the timed stages it calls
+    ("fusion.ccm", "FrameSource.read", "frames: decode"),
+    ("fusion.fuse", "view_frames", "view_frames (rest)"),
+    ("recon.clouds", "view_cloud", "clouds (view_cloud)"),
+    ("recon.clouds", "fit_table_plane", "table plane (rest)"),
+    ("recon.clouds", "fit_planes", "planes (RANSAC)"),
+    ("recon.masks", "segment_container", "masks (rest)"),
+    ("recon.masks", "container_points", "container points"),
+    ("fusion.pipeline", "capacity_observation", "capacity_observation (rest)"),
+    ("recon.capacity", "estimate_capacity", "capacity estimators"),
+    ("audio.io", "read_audio", "audio: read"),
+    ("audio.classifiers", "VectorClassifier.featurize", "audio: features"),
+    ("audio.nets", "MelCNN.featurize", "audio: features"),
+    ("audio.nets", "EmbeddingGRU.featurize", "audio: features"),
+    ("audio.classifiers", "VectorClassifier.predict_features", "audio: model"),
+    ("audio.nets", "_NetClassifier.predict_features", "audio: model"),
+    ("fusion.pipeline", "_ensemble", "audio: model folder"),
+    ("fusion.pipeline", "_audio", "audio (rest)"),
+    ("fusion.pipeline", "mass_from_probabilities", "mass"),
+    ("fusion.pipeline", "code_state", "code digests"),
+    ("fusion.pipeline", "process_recording", "process_recording (rest)"),
+    ("fusion.pipeline", "cache_key", "parent: cache key (input hashing)"),
+    ("fusion.pipeline", "ResultCache.get", "parent: cache read"),
+    ("fusion.pipeline", "ResultCache.put", "parent: cache write"),
+    ("fusion.pipeline", "write_submission", "parent: CSV"),
+)
+MASKS_STAGES = ("masks (rest)", "planes (RANSAC)", "container points")  # recon.masks and the RANSAC it calls
+ESTIMATOR_STAGES = ("capacity estimators",)
+_TIMES: dict[str, list[float]] = {}  # stage -> [wall s, cpu s, calls]
+_STACK = threading.local()
+
+
+def _timed(fn, stage: str):
+    """``fn`` timed into ``_TIMES[stage]``, exclusive of the timed functions it calls."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        stack = getattr(_STACK, "s", None)
+        if stack is None:
+            stack = _STACK.s = []
+        stack.append([0.0, 0.0])  # wall and CPU of the timed callees
+        w0, c0 = time.perf_counter(), time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            w, c = time.perf_counter() - w0, time.process_time() - c0
+            inner = stack.pop()
+            t = _TIMES.setdefault(stage, [0.0, 0.0, 0])
+            t[0] += w - inner[0]
+            t[1] += c - inner[1]
+            t[2] += 1
+            if stack:
+                stack[-1][0] += w
+                stack[-1][1] += c
+
+    wrapper._bench_timed = fn
+    return wrapper
+
+
+def install_timers() -> int:
+    """Wrap every function of :data:`STAGES` where it is defined and where a module bound it
+    by name (idempotent); returns how many were wrapped."""
+    import importlib
+
+    n = 0
+    for modname, attr, stage in STAGES:
+        try:
+            mod = importlib.import_module(modname)
+        except ImportError:
+            continue
+        owner, name = mod, attr
+        if "." in attr:
+            owner, name = getattr(mod, attr.split(".")[0], None), attr.split(".")[1]
+            if owner is None:
+                continue
+        fn = owner.__dict__.get(name)
+        if fn is None or hasattr(fn, "_bench_timed"):
+            continue
+        wrapped = _timed(fn, stage)
+        setattr(owner, name, wrapped)
+        n += 1
+        if owner is mod:
+            for other in list(sys.modules.values()):
+                if other is not mod and getattr(other, "__dict__", {}).get(name) is fn:
+                    setattr(other, name, wrapped)
+    return n
+
+
+def _rss_mb() -> tuple[float, float]:
+    """(current, peak) resident set size of this process, MB (VmRSS, VmHWM: getrusage's maxrss
+    survives exec, so a spawned worker would report its parent's peak)."""
+    kb = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                kb[line[:5]] = int(line.split()[1])
+    return kb["VmRSS"] / 1024, kb["VmHWM"] / 1024
+
+
+def take_times() -> dict:
+    """The stage times of this process so far (then reset), its pid and RSS."""
+    out = {k: list(v) for k, v in _TIMES.items()}
+    _TIMES.clear()
+    cur, peak = _rss_mb()
+    return {"times": out, "pid": os.getpid(), "rss_mb": cur, "peak_rss_mb": peak}
+
+
+def _stage_table(times: dict[str, list[float]], n: int, *, title: str, wall: float | None = None,
+                 workers: int = 1) -> str:
+    """Per recording: wall and CPU seconds of each stage, and shares."""
+    order = {s: i for i, (_, _, s) in enumerate(STAGES)}
+    total_w = sum(v[0] for v in times.values())
+    total_c = sum(v[1] for v in times.values())
+    lines = [f"{title} (load average {os.getloadavg()[0]:.1f})", "",
+             "| stage | calls / rec | wall s / rec | CPU s / rec | share of CPU |", "|---|---|---|---|---|"]
+    for stage, (w, c, k) in sorted(times.items(), key=lambda kv: order.get(kv[0], 99)):
+        lines.append(f"| {stage} | {k / n:.1f} | {w / n:.3f} | {c / n:.3f} | {100 * c / total_c:.1f} % |")
+    lines.append(f"| **timed total** | | **{total_w / n:.3f}** | **{total_c / n:.3f}** | 100 % |")
+    for label, group in (("recon.masks (segment_container, its RANSAC planes, container_points)", MASKS_STAGES),
+                         ("capacity estimators (recon.capacity and fits)", ESTIMATOR_STAGES)):
+        c = sum(times.get(s, [0, 0])[1] for s in group)
+        lines.append(f"| share: {label} | | | {c / n:.3f} | {100 * c / total_c:.1f} % |")
+    rest = total_c - sum(times.get(s, [0, 0])[1] for s in (*MASKS_STAGES, *ESTIMATOR_STAGES))
+    lines.append(f"| share: everything else | | | {rest / n:.3f} | {100 * rest / total_c:.1f} % |")
+    if wall is not None:
+        busy = total_w / max(workers, 1)
+        lines.append(f"| run wall (all in), / rec | | {wall / n:.3f} | | |")
+        if workers > 1:
+            lines.append(f"| Dask overhead and idle workers, / rec | | {(wall - busy) / n:.3f} | | |")
+    return "\n".join(lines)
+
+
+def _merge_times(parts: list[dict[str, list[float]]]) -> dict[str, list[float]]:
+    out: dict[str, list[float]] = {}
+    for p in parts:
+        for k, v in p.items():
+            t = out.setdefault(k, [0.0, 0.0, 0])
+            for i in range(3):
+                t[i] += v[i]
+    return out
+
+
+def warm_up(root: str, rid: str, config) -> float:
+    """Process one recording untimed (imports, model loading, compilation); its seconds."""
+    from fusion.pipeline import process_recording
 
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=REPO)
+    process_recording(root, rid, config)
+    take_times()
     return time.perf_counter() - t0
 
 
-def bench_batch(out: Path, n: int, scale: float, calib: Path | None, workers: int, n_frames: int) -> int:
+def timed_run(root: Path, out: Path, *, workers: int, config=None, n: int | None = None, warm: bool = False) -> dict:
+    """``run_pipeline`` on ``root`` (a fresh cache) with the stages timed, in this process or on a
+    local cluster of ``workers`` processes (made here so that their stages can be timed; the
+    cluster's start and close are part of the wall time, as in ``fillmass estimate``). With
+    ``warm``, each process first handles one recording untimed and the cluster is started
+    before the clock: the per-recording cost of a long run, without its start-up."""
+    import logging
+
+    from fusion.ccm import list_recordings
+    from fusion.pipeline import PipelineConfig, run_pipeline
+
+    config = config or PipelineConfig()
+    if n is not None:  # a subset: a root of links to the first n recordings
+        root = _subset(root, out.parent / f"subset_{n}", n)
+    cache = out.with_name(out.name + ".cache")
+    shutil.rmtree(cache, ignore_errors=True)
+    out.unlink(missing_ok=True)
+    install_timers()
+    first = list_recordings(root).recordings[0].id
+    startup = warm_up(str(root), first, config) if warm else 0.0
+    take_times()
+    procs = []
+    if workers >= 1:
+        import bench_pipeline as me  # by reference, so that the workers import this module
+        from distributed import Client, LocalCluster
+
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+            client.run(me.install_timers)
+            if warm:
+                startup = max(client.run(me.warm_up, str(root), first, config).values())
+                t0 = time.perf_counter()
+            rep = run_pipeline(root, out, config, scheduler=cluster.scheduler_address, cache=cache, progress=False,
+                               log=lambda s: None)
+            wall = time.perf_counter() - t0
+            procs = list(client.run(me.take_times).values())
+    else:
+        t0 = time.perf_counter()
+        rep = run_pipeline(root, out, config, cache=cache, progress=False, log=lambda s: None)
+        wall = time.perf_counter() - t0
+    parent = take_times()
+    times = _merge_times([parent["times"], *(p["times"] for p in procs)])
+    return {"report": rep, "wall": wall, "times": times, "parent": parent, "workers": procs, "out": out,
+            "n": len(rep.computed) + len(rep.bad), "startup": startup}
+
+
+def _subset(root: Path, dest: Path, n: int) -> Path:
+    """A root holding the first ``n`` recordings of ``root`` (symbolic links, no copies)."""
+    from fusion.ccm import list_recordings, write_annotations
+
+    ids = [r.id for r in list_recordings(root).recordings][:n]
+    shutil.rmtree(dest, ignore_errors=True)
+    for p in root.rglob("*"):
+        rel = p.relative_to(root)
+        if rel.parts[0] == "_gt" or rel.name == "annotation.csv" or p.is_dir():
+            continue
+        if not any(i in rel.as_posix() for i in ids):
+            continue
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        (dest / rel).symlink_to(p)
+    if (root / "annotation.csv").is_file():
+        rows = [r for k, r in read_annotations(root / "annotation.csv").items() if f"{int(k):06d}" in ids]
+        write_annotations(dest / "annotation.csv", rows)
+    return dest
+
+
+def _rss_lines(run: dict) -> str:
+    p = run["parent"]
+    s = f"peak RSS: parent {p['peak_rss_mb']:.0f} MB (now {p['rss_mb']:.0f} MB)"
+    for w in run["workers"]:
+        s += f"; worker {w['pid']} {w['peak_rss_mb']:.0f} MB (now {w['rss_mb']:.0f} MB)"
+    return s
+
+
+def bench_stages(root: Path, n: int | None, workers: int, out: Path) -> int:
+    out.mkdir(parents=True, exist_ok=True)
+    run = timed_run(root, out / "sub.csv", workers=workers, n=n, warm=True)
+    label = "serial" if workers == 0 else f"--workers {workers}"
+    print(_stage_table(run["times"], run["n"], title=f"{root}, {run['n']} recordings, {label}, after a warm-up "
+                                                     f"recording per process ({run['startup']:.1f} s): per recording",
+                       wall=run["wall"], workers=max(workers, 1)))
+    print(_rss_lines(run))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# A batch
+
+
+def bench_batch(out: Path, n: int, scale: float, calib: Path | None, workers: int, n_frames: int, seed: int,
+                root: Path | None) -> int:
     import json
 
-    py = sys.executable
-    root = out / "set"
-    if not (root / "annotation.csv").is_file():
-        half = n // 2
-        t = _run([py, "-m", "fusion.cli", "synth", str(out / "a"), "--n", str(half), "--seed", "21", "--scale",
-                  str(scale), "--n-frames", str(n_frames)])
-        extra = ["--calib", str(calib)] if calib else []
-        t += _run([py, "-m", "fusion.cli", "synth", str(out / "b"), "--n", str(n - half), "--seed", "22", "--scale",
-                   str(scale), "--n-frames", str(n_frames), *extra])
-        print(f"synthesised {n} recordings in {t:.0f} s")
-        _merge(out / "a", out / "b", root, half)
-    times = {}
-    for label, extra in (("serial", []), (f"--workers {workers}", ["--workers", str(workers)])):
-        sub = out / f"sub_{label.replace(' ', '').replace('-', '')}.csv"
-        for p in (sub.with_name(sub.name + ".cache"),):
-            if p.exists():
-                import shutil
+    if root is None:
+        root = out / "set"
+        if not (root / "annotation.csv").is_file():
+            from fusion.synth import SynthConfig, synthesize_recordings
 
-                shutil.rmtree(p)
-        times[label] = _run([py, "-m", "fusion.cli", "estimate", str(root), "--out", str(sub), "--no-progress",
-                             *extra])
-        times[label + " csv"] = sub
-    a, b = (list(csv.reader(open(times[k + " csv"]))) for k in ("serial", f"--workers {workers}"))
-    t_col = a[0].index("Execution time")
-    same = [r[:t_col] for r in a] == [r[:t_col] for r in b]
-    print(f"\nserial and --workers {workers} CSVs identical (but the execution time): {same}")
+            t0 = time.perf_counter()
+            half = n // 2
+            synthesize_recordings(out / "a", SynthConfig(n=half, seed=seed, scale=scale, n_frames=n_frames),
+                                  progress=False, workers=2)
+            synthesize_recordings(out / "b", SynthConfig(n=n - half, seed=seed + 1, scale=scale, n_frames=n_frames,
+                                                         calib=calib), progress=False, workers=2)
+            print(f"synthesised {n} recordings in {time.perf_counter() - t0:.0f} s")
+            _merge(out / "a", out / "b", root, half)
+    runs = {}
+    for label, w in (("serial", 0), (f"--workers {workers}", workers)):
+        runs[label] = timed_run(root, out / f"sub_{w}.csv", workers=w)
+        r = runs[label]
+        print(_stage_table(r["times"], r["n"], title=f"{root}, {r['n']} recordings, {label}: per recording",
+                           wall=r["wall"], workers=max(w, 1)))
+        print(_rss_lines(r) + "\n")
+    a, b = (_rows_without_time(runs[k]["out"]) for k in runs)
+    print(f"serial and --workers {workers} CSVs identical (but the execution time): {a == b}")
     print(f"\n| run | wall s | s / recording | projected for {CCM_RECORDINGS} CCM recordings |\n|---|---|---|---|")
-    for label in ("serial", f"--workers {workers}"):
-        per = times[label] / n
-        print(f"| {label} | {times[label]:.1f} | {per:.2f} | {per * CCM_RECORDINGS / 60:.0f} min |")
-    sub = times["serial csv"]
-    _run([py, "-m", "fusion.cli", "score", str(sub), "--annotation", str(root / "annotation.csv"),
-          "--out", str(out / "scores.json")])
-    rep = json.loads(sub.with_name(sub.stem + ".report.json").read_text())
+    for label, r in runs.items():
+        per = r["wall"] / r["n"]
+        print(f"| {label} | {r['wall']:.1f} | {per:.2f} | {per * CCM_RECORDINGS / 60:.0f} min |")
+    sub = runs["serial"]["out"]
+    from fusion.cli import main as cli
+
+    cli(["score", str(sub), "--annotation", str(root / "annotation.csv"), "--out", str(out / "scores.json")])
+    rep = runs["serial"]["report"]
     ann = read_annotations(root / "annotation.csv")
     items = []
-    for rid, r in rep["recordings"].items():
-        a = r["audio"]
+    for rid, r in rep.results.items():
+        a = r.audio
         if a:
             g = ann[str(int(rid))]
             items.append((g["container capacity"] * 1e-6, a["type_proba"], a["level_proba"], a["filling_type"],
                           a["filling_level"], None, float(g["filling mass"])))
     print()
     print(_mass_table(items, f"filling-mass score on {root} with the annotated capacity (audio only)"))
-    per_rec = [r["seconds"] for r in rep["recordings"].values() if r["seconds"]]
-    print(f"\nper recording inside the pipeline: median {np.median(per_rec):.2f} s, max {np.max(per_rec):.2f} s")
-    caps = [(k, v["status"], v["reason"][:80]) for r in rep["recordings"].values() for k, v in r["tasks"].items()
-            if v["status"] != "ok"]
     reasons: dict[str, int] = {}
-    for k, _, why in caps:
-        reasons[f"{k}: {why}"] = reasons.get(f"{k}: {why}", 0) + 1
+    for r in rep.results.values():
+        for k, v in r.tasks.items():
+            if v["status"] != "ok":
+                reasons[f"{k}: {v['reason'][:80]}"] = reasons.get(f"{k}: {v['reason'][:80]}", 0) + 1
     for why, c in sorted(reasons.items(), key=lambda x: -x[1])[:8]:
         print(f"not estimated {c}x: {why}")
+    (out / "batch.json").write_text(json.dumps({k: {"wall": r["wall"], "n": r["n"], "times": r["times"],
+                                                    "parent": r["parent"], "workers": r["workers"]}
+                                                for k, r in runs.items()}, indent=1))
     return 0
+
+
+def _rows_without_time(path: Path) -> list[list[str]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    t = rows[0].index("Execution time")
+    return [r[:t] + r[t + 1:] for r in rows]
 
 
 def _merge(a: Path, b: Path, root: Path, offset: int) -> None:
     """One root from two synthetic sets, b's ids shifted by ``offset``."""
-    import shutil
-
     from fusion.ccm import write_annotations
 
     rows = list(read_annotations(a / "annotation.csv").values())
@@ -178,17 +436,26 @@ def main() -> int:
     m = sub.add_parser("mass")
     m.add_argument("oof", type=Path)
     m.add_argument("--annotation", type=Path, default=REPO.parent / "shared/data/ccm_annotations/ccm_train_annotation.csv")
+    s = sub.add_parser("stages")
+    s.add_argument("root", type=Path)
+    s.add_argument("--n", type=int, default=None)
+    s.add_argument("--workers", type=int, default=0)
+    s.add_argument("--out", type=Path, default=Path("/tmp/fillmass_bench_stages"))
     b = sub.add_parser("batch")
     b.add_argument("out", type=Path)
+    b.add_argument("--root", type=Path, default=None, help="an existing set instead of synthesising OUT/set")
     b.add_argument("--n", type=int, default=48)
+    b.add_argument("--seed", type=int, default=21)
     b.add_argument("--scale", type=float, default=1.0)
-    b.add_argument("--n-frames", type=int, default=4)
+    b.add_argument("--n-frames", type=int, default=3)
     b.add_argument("--calib", type=Path, default=REPO.parent / "shared/data/ccm_id12_0000/calib")
     b.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     if args.cmd == "mass":
         return bench_mass(args.oof, args.annotation)
-    return bench_batch(args.out, args.n, args.scale, args.calib, args.workers, args.n_frames)
+    if args.cmd == "stages":
+        return bench_stages(args.root, args.n, args.workers, args.out)
+    return bench_batch(args.out, args.n, args.scale, args.calib, args.workers, args.n_frames, args.seed, args.root)
 
 
 if __name__ == "__main__":

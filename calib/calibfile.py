@@ -67,6 +67,10 @@ PICKLE_GLOBALS: dict[tuple[str, str], object] = {
     ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
+    # numpy arrays in protocol-5 pickles (pickle.HIGHEST_PROTOCOL): the array's bytes, dtype and
+    # shape, in band; an object dtype cannot be built from a buffer (numpy refuses it)
+    ("numpy.core.numeric", "_frombuffer"): np._core.numeric._frombuffer,
+    ("numpy._core.numeric", "_frombuffer"): np._core.numeric._frombuffer,
     # numpy scalars (np.float64 values)
     ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
     ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,

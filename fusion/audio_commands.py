@@ -272,15 +272,19 @@ def _labels(kept):
 
 
 def write_predictions(path: str | Path, ids: list[str], pred, *, id_column: str) -> Path:
-    """Write the CORSMAL audio columns (probabilities to 4 decimals, codes as integers)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow([id_column, *PREDICTION_COLUMNS])
-        for rid, tp, t, lp, lv in zip(ids, pred.type_proba, pred.filling_type, pred.level_proba, pred.filling_level):
-            w.writerow([rid, *(f"{v:.4f}" for v in tp), int(t), *(f"{v:.4f}" for v in lp), int(lv)])
-    return path
+    """Write the CORSMAL audio columns (probabilities to 4 decimals, codes as integers), whole or
+    not at all (:func:`fusion.atomic.write_atomic`)."""
+    from .atomic import write_atomic
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow([id_column, *PREDICTION_COLUMNS])
+            for rid, tp, t, lp, lv in zip(ids, pred.type_proba, pred.filling_type, pred.level_proba,
+                                          pred.filling_level):
+                w.writerow([rid, *(f"{v:.4f}" for v in tp), int(t), *(f"{v:.4f}" for v in lp), int(lv)])
+
+    return write_atomic(path, write)
 
 
 @dataclass(frozen=True)
@@ -389,6 +393,25 @@ class AudioEval(_ModelOptions):
         return 0
 
 
+_ENSEMBLES: dict[tuple, object] = {}
+
+
+def _loaded_ensemble(folder: Path, load):
+    """``load(folder)``, once per process for the same files (name, size, mtime): reading the
+    skops forests checks every node (~1-3 s), and ``fillmass demo`` (or a test session) predicts
+    with the same folder again and again. Predicting does not change an ensemble."""
+    folder = Path(folder)
+    try:
+        files = sorted(p for p in folder.rglob("*") if p.is_file())
+        key = (str(folder.resolve()), tuple((p.name, p.stat().st_size, p.stat().st_mtime_ns) for p in files))
+    except OSError:
+        return load(folder)  # let the loader name what is wrong
+    if key not in _ENSEMBLES:
+        _ENSEMBLES.clear()
+        _ENSEMBLES[key] = load(folder)
+    return _ENSEMBLES[key]
+
+
 @dataclass(frozen=True)
 class AudioPredict:
     """Predict filling type and level of every recording of ROOT with a trained model folder."""
@@ -407,7 +430,7 @@ class AudioPredict:
         from audio.ensemble import load_ensemble
 
         try:
-            ens = load_ensemble(self.model)
+            ens = _loaded_ensemble(self.model, load_ensemble)
             source = open_audio_source(self.root)
         except (ModelFileError, SourceError) as e:
             print(f"error: {e}", file=sys.stderr)
@@ -425,7 +448,11 @@ class AudioPredict:
 
         pred = combine_predictions([m.predict_features(f) for m, f in zip(ens.members, feats)],
                                    consistency=ens.consistency)
-        write_predictions(self.out, [i.id for i in kept], pred, id_column=source.id_column)
+        try:
+            write_predictions(self.out, [i.id for i in kept], pred, id_column=source.id_column)
+        except OSError as e:
+            print(f"error: cannot write {self.out} ({e.strerror or e}); nothing written", file=sys.stderr)
+            return 2
         print(f"wrote {self.out}: {len(kept)} prediction(s)" + (f", {len(errors)} skipped" if errors else ""))
         return 0
 

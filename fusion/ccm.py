@@ -20,6 +20,7 @@ align-to-colour writes it.
 from __future__ import annotations
 
 import csv
+import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -37,6 +38,10 @@ __all__ = [
     "STREAMS",
     "DEPTH_IMAGER",
     "RecordingError",
+    "ImageFileError",
+    "MAX_IMAGE_PIXELS",
+    "png_size",
+    "read_png",
     "FrameSource",
     "Recording",
     "RecordingListing",
@@ -105,6 +110,67 @@ class RecordingError(Exception):
 # Frame sources
 
 
+MAX_IMAGE_PIXELS = 4096 * 4096
+"""Most pixels an image file may claim in its header before it is decoded (a CCM frame has
+1280 x 720 = 0.9 M): a PNG of a few bytes can claim 10^10 pixels and decode to tens of GB."""
+
+
+class ImageFileError(ValueError):
+    """An image file is missing, not a PNG, claims too many pixels, or cannot be decoded.
+
+    Attributes
+    ----------
+    path : Path
+    reason : str
+    """
+
+    def __init__(self, path: str | Path, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+def png_size(path: str | Path, *, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[int, int]:
+    """(width, height) from a PNG's header, checked before anything is decoded.
+
+    Raises
+    ------
+    ImageFileError
+        When the file cannot be read, is not a PNG, or claims more than ``max_pixels``.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as e:
+        raise ImageFileError(path, f"cannot read ({e.strerror or e})") from e
+    if not head:
+        raise ImageFileError(path, "empty file (0 bytes), not a PNG")
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        if head.startswith(b"\x89PNG"):
+            raise ImageFileError(path, "unreadable or truncated image (its PNG header is incomplete)")
+        raise ImageFileError(path, "not a PNG file")
+    w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if w <= 0 or h <= 0:
+        raise ImageFileError(path, f"PNG header claims {w}x{h} pixels")
+    if w * h > max_pixels:
+        raise ImageFileError(path, f"PNG header claims {w}x{h} pixels, more than the {max_pixels} an image "
+                                   "here may have: refused, not decoded")
+    return w, h
+
+
+def read_png(path: str | Path, flags: int | None = None, *, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """Decode a PNG with OpenCV (``cv2.IMREAD_UNCHANGED`` by default) after :func:`png_size`
+    checked its header; raises :class:`ImageFileError` naming the file and what is wrong."""
+    import cv2
+
+    png_size(path, max_pixels=max_pixels)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    if img is None:
+        raise ImageFileError(path, "unreadable or truncated image")
+    return img
+
+
 def _numbered_pngs(folder: Path) -> list[tuple[int, Path]]:
     """Numbered images of a folder, sorted by their number (never by listing order)."""
     items = []
@@ -115,6 +181,16 @@ def _numbered_pngs(folder: Path) -> list[tuple[int, Path]]:
                 items.append((int(m.group(1)), p))
     items.sort()
     return items
+
+
+def _open_video(path: Path, *, threads: int):
+    """An OpenCV capture whose FFmpeg decoder runs ``threads`` threads: 1 to read a header
+    (a decoder's thread pool costs more to start and join than the header read), and for frames
+    OpenCV's own setting (``cv2.setNumThreads``, which the pipeline holds at its ``threads`` per
+    worker; FFmpeg would otherwise start one thread per core in every worker)."""
+    import cv2
+
+    return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, max(1, int(threads))])
 
 
 @dataclass
@@ -153,7 +229,7 @@ class FrameSource:
             if self.is_video:
                 import cv2
 
-                cap = cv2.VideoCapture(str(self.path))
+                cap = _open_video(self.path, threads=1)
                 if not cap.isOpened():
                     raise self._error("video cannot be opened")
                 n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -171,8 +247,10 @@ class FrameSource:
         if self.is_video:
             import cv2
 
-            cap = cv2.VideoCapture(str(self.path))
+            cap = _open_video(self.path, threads=1)
             w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+            if self._count is None and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) > 0:
+                self._count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))  # spares len() an open
             cap.release()
             if w <= 0 or h <= 0:
                 raise self._error("video cannot be opened")
@@ -180,11 +258,10 @@ class FrameSource:
         pngs = self._png_list()
         if not pngs:
             raise self._error("no frames")
-        with open(pngs[0][1], "rb") as f:
-            head = f.read(24)
-        if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
-            raise self._error("not a PNG file", pngs[0][1])
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        try:
+            return png_size(pngs[0][1])
+        except ImageFileError as e:
+            raise self._error(e.reason, e.path) from None
 
     @property
     def frame_numbers(self) -> list[int]:
@@ -218,9 +295,9 @@ class FrameSource:
     def _read_video(self, index: int) -> np.ndarray:
         import cv2
 
-        cap = cv2.VideoCapture(str(self.path))
+        cap = _open_video(self.path, threads=cv2.getNumThreads())
         try:
-            if index:
+            if index:  # a seek: FFmpeg decodes from the key frame before it, not from the start
                 cap.set(cv2.CAP_PROP_POS_FRAMES, index)
             ok, img = cap.read()
         finally:
@@ -230,12 +307,10 @@ class FrameSource:
         return img
 
     def _read_png(self, path: Path) -> np.ndarray:
-        import cv2
-
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise self._error("unreadable or truncated image", path)
-        return img
+        try:
+            return read_png(path)
+        except ImageFileError as e:
+            raise self._error(e.reason, e.path) from None
 
     def _convert(self, img: np.ndarray, path: Path) -> np.ndarray:
         import cv2
@@ -407,6 +482,8 @@ def list_recordings(
 def open_recording(root: str | Path, recording_id: str | int) -> Recording:
     """Open one recording of a root by id (raises :class:`RecordingError` if it is bad)."""
     root = Path(root)
+    if not root.is_dir():
+        raise RecordingError(str(recording_id), root, "root folder not found")
     layout = _detect_layout(root)
     if layout == "ccm2021":
         rid = f"{int(recording_id):06d}"
@@ -472,7 +549,10 @@ def _sized_to_frames(rid: str, view: View, streams: Mapping[str, FrameSource]) -
         src = next((streams[n] for n in names if n in streams), None)
         if src is None or imager not in intr:
             continue
-        w, h = src.size
+        try:
+            w, h = src.size
+        except RecordingError:
+            continue  # a broken stream is reported when it is read; the other streams stay usable
         if (w, h) != (intr[imager].width, intr[imager].height):
             intr[imager] = Intrinsics(K=intr[imager].K, width=w, height=h, dist=intr[imager].dist)
             changed = True
@@ -618,30 +698,54 @@ def _find_annotations(root: Path) -> dict[str, dict] | None:
     return None
 
 
-def read_annotations(path: str | Path) -> dict[str, dict[str, float | int]]:
+def read_annotations(path: str | Path, *, required: Iterable[str] = ()) -> dict[str, dict[str, float | int]]:
     """Read a CCM 2021 annotation CSV into rows keyed by ``id`` (as a string, no zero padding).
+
+    Parameters
+    ----------
+    path : str or Path
+    required : iterable of str
+        Columns besides ``id`` that must be there (e.g. those a score reads).
 
     Raises
     ------
     RecordingError
-        If the file is missing or lacks the ``id`` column.
+        Naming the file (and the line and column) if it is missing, not a text CSV, lacks the
+        ``id`` or a required column, or holds a value that is not a finite number.
     """
     path = Path(path)
     try:
         with open(path, newline="") as f:
             reader = csv.DictReader(f)
-            if reader.fieldnames is None or "id" not in reader.fieldnames:
+            fields = [k.strip() for k in reader.fieldnames or ()]
+            if "id" not in fields:
                 raise RecordingError("-", path, "annotation CSV has no 'id' column")
+            missing = [c for c in required if c not in fields]
+            if missing:
+                raise RecordingError("-", path, f"annotation CSV lacks the column(s) {missing}")
             rows = {}
             for line, row in enumerate(reader, start=2):
-                try:
-                    parsed = {k.strip(): _number(v) for k, v in row.items() if k is not None}
-                except ValueError as e:
-                    raise RecordingError("-", path, f"line {line}: {e}") from e
-                rows[str(int(parsed["id"]))] = parsed
+                parsed = {}
+                for k, v in row.items():
+                    if k is None:
+                        continue
+                    try:
+                        parsed[k.strip()] = _number(v)
+                    except ValueError:
+                        raise RecordingError("-", path, f"line {line}, column {k.strip()!r}: not a number ({v!r})") from None
+                    if not math.isfinite(parsed[k.strip()]):
+                        raise RecordingError("-", path, f"line {line}, column {k.strip()!r}: not finite ({v!r})")
+                rid = parsed.get("id", -1)
+                if rid < 0 or not float(rid).is_integer():
+                    raise RecordingError("-", path, f"line {line}: id must be an integer >= 0, got {row.get('id')!r}")
+                rows[str(int(rid))] = parsed
             return rows
     except OSError as e:
         raise RecordingError("-", path, f"cannot read annotation CSV ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise RecordingError("-", path, f"not a text CSV file ({e.reason})") from e
+    except csv.Error as e:
+        raise RecordingError("-", path, f"not a CSV file ({e})") from e
 
 
 def _number(v: str | None) -> float | int:

@@ -287,6 +287,10 @@ class Export:
         except (NoFitError, ExportError) as e:
             print(f"error: cannot export recording {rec.id}: {e}; nothing written", file=sys.stderr)
             return 2
+        except OSError as e:  # a read-only --out, a full disk: the files appear together or not at all
+            print(f"error: cannot write {e.filename or self.out} ({e.strerror or e}); nothing written",
+                  file=sys.stderr)
+            return 2
         tot = sc.total
         print(f"recording {rec.id}: {fit.estimator} fit, {type(fit.primitive).__name__}, capacity "
               f"{sc.capacity * 1e6:.1f} mL, filling {sc.fill_fraction:.2f} "

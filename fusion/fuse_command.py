@@ -59,8 +59,18 @@ class Fuse:
             return 2
         config = FuseConfig(masks=self.masks, register_c4=self.register_c4, maskrcnn_weights=self.maskrcnn_weights,
                             stride=self.stride)
-        statuses = run_fuse(self.root, self.out, ids=self.id or None, frame=frame, config=config,
-                            masks_dir=self.masks_dir)
+        from .ccm import RecordingError
+
+        try:
+            statuses = run_fuse(self.root, self.out, ids=self.id or None, frame=frame, config=config,
+                                masks_dir=self.masks_dir)
+        except RecordingError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except OSError as e:  # a read-only --out, a full disk: each file is written whole or not at all
+            print(f"error: cannot write {e.filename or self.out} ({e.strerror or e}); the recordings "
+                  "written before it are complete", file=sys.stderr)
+            return 2
         n_ok = sum(s == "ok" for s in statuses.values())
         print(f"fused {n_ok} of {len(statuses)} recording(s) into {self.out}")
         return 0 if n_ok or not statuses else 1

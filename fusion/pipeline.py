@@ -84,7 +84,11 @@ class PipelineConfig:
         Container masks for the capacity (see ``recon.masks``).
     frames : tuple[int, ...]
         Frame indices the capacity is estimated on (each fitted alone, the median kept); only
-        these frames are decoded.
+        these frames are decoded. Three by default: a single frame's masks are wrong often
+        enough (the forearm taken along, the torso behind a box) that the median of three
+        scored 0.553 against 0.444 for frame 0 alone (capacity score, depth masks, dev sets
+        of seeds 501 and 502), for about twice the time of a recording. Past a short
+        recording's end the last frame is used once.
     mask_dir : Path or None
         For ``masks="given"``: ``<mask_dir>/<id>/masks/<view>_rgb_visible_NNNN.png`` (the layout
         of a synthetic set's ``_gt``).
@@ -100,13 +104,14 @@ class PipelineConfig:
     mass : {"argmax", "expectation"}
         Filling mass from the decided type and level, or their expectation.
     threads : int
-        CPU threads of torch inside one recording (the same in every worker, so that serial and
-        parallel runs compute alike).
+        CPU threads of every pool (torch, OpenCV, BLAS, OpenMP) inside one recording, the same in
+        every worker, so that serial and parallel runs compute alike and N workers on N cores do
+        not oversubscribe them (:class:`_ThreadLimits`).
     """
 
     estimators: tuple[str, ...] = ("auto",)
     masks: Literal["depth", "given", "maskrcnn"] = "depth"
-    frames: tuple[int, ...] = (0,)
+    frames: tuple[int, ...] = (0, 1, 2)
     mask_dir: Path | None = None
     audio_model: Path | None = ASSETS / "audio_model"
     embedding_model: Path | None = None
@@ -171,12 +176,45 @@ def _hash_file(h, path: Path) -> None:
             h.update(block)
 
 
-def _digest_files(paths: Iterable[Path], *, base: Path | None = None) -> str:
+_SAMPLED_ABOVE = 8 << 20  # bytes; videos above this are fingerprinted, not read whole
+_SAMPLE_HEAD, _SAMPLE_TAIL, _SAMPLE_BLOCK, _SAMPLE_BLOCKS = 4 << 20, 1 << 20, 64 << 10, 32
+
+
+def _sample_file(h, path: Path) -> None:
+    """A video's fingerprint: its size, its first 4 MiB (the container header and the first
+    groups of pictures, what a seek to the early frames decodes), its last 1 MiB (where an mp4
+    without "faststart" keeps its index) and 32 blocks of 64 KiB spread evenly in between.
+
+    Hashing a whole CCM recording's twelve videos reads hundreds of MB to decode a few frames;
+    this reads ~6 MB per video. A re-encoded, trimmed or replaced video changes its size or
+    these bytes; only an in-place edit of the same length that misses every sampled byte goes
+    unseen (then delete its cache entry, or the cache folder)."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        h.update(f"size={size}\0".encode())
+        h.update(f.read(_SAMPLE_HEAD))
+        inner = size - _SAMPLE_HEAD - _SAMPLE_TAIL
+        for i in range(_SAMPLE_BLOCKS):
+            f.seek(_SAMPLE_HEAD + (inner - _SAMPLE_BLOCK) * i // (_SAMPLE_BLOCKS - 1))
+            h.update(f.read(_SAMPLE_BLOCK))
+        f.seek(size - _SAMPLE_TAIL)
+        h.update(f.read(_SAMPLE_TAIL))
+
+
+def _digest_files(paths: Iterable[Path], *, base: Path | None = None, sampled: Iterable[Path] = ()) -> str:
+    """Digest of the files' names (relative to ``base``) and contents; the ``sampled`` ones
+    larger than 8 MiB by their fingerprint (:func:`_sample_file`)."""
     h = hashlib.blake2b(digest_size=20)
+    sampled = set(sampled)
     for p in sorted(paths, key=str):
-        name = str(p.relative_to(base)) if base is not None else str(p)
+        # a --mask-dir or --embeddings outside ROOT: named by its absolute path
+        name = str(p.relative_to(base)) if base is not None and p.is_relative_to(base) else str(p)
         h.update(name.encode() + b"\0")
-        _hash_file(h, p)
+        if p in sampled and p.stat().st_size > _SAMPLED_ABOVE:
+            h.update(b"sampled\0")
+            _sample_file(h, p)
+        else:
+            _hash_file(h, p)
         h.update(b"\1")
     return h.hexdigest()
 
@@ -195,6 +233,7 @@ _CODE_PACKAGES = ("calib", "audio", "recon")
 _CODE_FUSION = ("fusion/ccm.py", "fusion/mass.py", "fusion/pipeline.py", "fusion/scores.py")
 _CODE_OPTIONAL = ("recon/capacity.py", "recon/masks.py", "recon/clouds.py", "fusion/fuse.py")
 _FILE_DIGESTS: dict[tuple[str, int, int], str] = {}
+_CODE_FILES: dict = {}  # the imported modules' names, and their source files
 
 
 def _file_digest(path: Path) -> str:
@@ -215,16 +254,18 @@ def code_state() -> dict[str, str]:
     this process imported, the fusion modules of the pipeline) and of the capacity modules,
     ``"absent"`` where missing: an entry is redone when one of them changes or appears. Only
     the modules imported count, so an edit elsewhere in the tree keeps the cache."""
-    files = set(_CODE_FUSION) | set(_CODE_OPTIONAL)
-    for name, mod in list(sys.modules.items()):
-        if name.split(".")[0] in _CODE_PACKAGES:
-            f = getattr(mod, "__file__", None)
+    names = frozenset(n for n in sys.modules if n.split(".")[0] in _CODE_PACKAGES)
+    if _CODE_FILES.get("names") != names:  # resolving every module's path is the costly part
+        files = set(_CODE_FUSION) | set(_CODE_OPTIONAL)
+        for name in names:
+            f = getattr(sys.modules.get(name), "__file__", None)
             if f:
                 try:
                     files.add(Path(f).resolve().relative_to(REPO).as_posix())
                 except ValueError:
                     pass
-    return {rel: _file_digest(REPO / rel) for rel in sorted(files)}
+        _CODE_FILES.update(names=names, files=sorted(files))
+    return {rel: _file_digest(REPO / rel) for rel in _CODE_FILES["files"]}
 
 
 def _code_matches(state: dict[str, str]) -> bool:
@@ -276,14 +317,15 @@ def _rig_text(rig) -> str:
 
 
 def cache_key(rec, config: PipelineConfig, root: Path, *, models: str) -> str:
-    """Digest of one recording's inputs (content), calibration, the options and the models (the
-    code is checked per entry, :func:`code_state`)."""
+    """Digest of one recording's inputs (content; videos by a fingerprint, :func:`_sample_file`),
+    calibration, the options and the models (the code is checked per entry, :func:`code_state`)."""
     h = hashlib.blake2b(digest_size=20)
     h.update(f"{CACHE_FORMAT}/{_CACHE_VERSION}\0{rec.id}\0{rec.layout}\0".encode())
     h.update(json.dumps(_config_json(config), sort_keys=True).encode())
     h.update(f"\0models={models}\0".encode())
     h.update(_rig_text(rec.rig).encode())
-    h.update(b"\0inputs=" + _digest_files(recording_inputs(rec, config, root), base=root).encode())
+    videos = [src.path for streams in rec.sources.values() for src in streams.values() if src.is_video]
+    h.update(b"\0inputs=" + _digest_files(recording_inputs(rec, config, root), base=root, sampled=videos).encode())
     return h.hexdigest()
 
 
@@ -320,6 +362,8 @@ class ResultCache:
         it is for other inputs; ``(None, reason)`` when the entry is corrupt."""
         p = self.path(rid)
         if not p.is_file():
+            if p.is_symlink() or p.exists():  # a folder, a dangling link, a fifo: never ours
+                return None, f"{p}: not a regular file"
             return None, None
         try:
             entry = json.loads(p.read_text())
@@ -340,7 +384,16 @@ class ResultCache:
         payload = result.to_json()
         entry = {"format": CACHE_FORMAT, "version": _CACHE_VERSION, "id": result.id, "key": key,
                  "digest": self._payload_digest(payload), "result": payload}
-        return write_atomic(self.path(result.id), lambda tmp: tmp.write_text(json.dumps(entry)))
+        p = self.path(result.id)
+        if p.is_symlink() or (p.exists() and not p.is_file()):
+            # what get() reported as corrupt; a rename cannot replace a folder
+            import shutil
+
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        return write_atomic(p, lambda tmp: tmp.write_text(json.dumps(entry)))
 
 
 class _OutputLock:
@@ -408,7 +461,7 @@ def _given_mask(mask_dir: Path | None, rid: str, view: str, k: int) -> Path | No
     return p if p.is_file() else None
 
 
-def capacity_observation(rec, *, frames: tuple[int, ...] = (0,), masks: str = "depth",
+def capacity_observation(rec, *, frames: tuple[int, ...] = (0, 1, 2), masks: str = "depth",
                          mask_dir: Path | None = None):
     """A ``recon.capacity.CapacityObservation`` of some frames of a recording.
 
@@ -436,6 +489,21 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0,), masks: str = "d
 
     notes: list[str] = []
     observed = []
+    # A frame past a short recording's end would be read as its last frame again (view_frames
+    # clamps): the median over frames would then count that frame twice.
+    from .ccm import RecordingError
+
+    counts = []
+    for v in rec.views:
+        try:
+            counts += [rec.frame_count(v, "rgb")] if "rgb" in rec.streams(v) else []
+        except RecordingError:
+            pass  # view_frames reports the broken stream
+    last = min(counts) - 1 if counts and min(counts) > 0 else None
+    if last is not None and any(k > last for k in frames):
+        kept = tuple(dict.fromkeys(min(k, last) for k in frames))
+        notes.append(f"frames {list(frames)} asked, the recording has {last + 1}: using {list(kept)}")
+        frames = kept
     for k in frames:
         vfs, problems = view_frames(rec, k)
         notes += [f"frame {k} {v}: {why}" for v, why in problems.items()]
@@ -457,16 +525,24 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0,), masks: str = "d
         if masks == "given":
             import cv2
 
+            from .ccm import ImageFileError, read_png
+
             given = {}
             for v in posed:
                 p = _given_mask(mask_dir, rec.id, v, k)
-                given[v] = None if p is None else cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        results = segment_container(posed, method=masks, plane=plane, given=given)
+                try:  # the header is checked first: a mask PNG may claim 10^10 pixels
+                    given[v] = None if p is None else read_png(p, cv2.IMREAD_GRAYSCALE)
+                except ImageFileError as e:
+                    given[v] = None
+                    notes.append(f"frame {k} {v}: given mask refused: {e}")
+        # The clouds are handed on so that the segmenter does not back-project the depth again.
+        results = segment_container(posed, method=masks, plane=plane, given=given, clouds=clouds)
         ok = {v: r for v, r in results.items() if r.status == "ok" and r.mask is not None}
         notes += [f"frame {k} {v}: mask failed ({r.reason})" for v, r in results.items() if v not in ok]
         if not ok:
             continue
-        cp = container_points({v: c for v, c in clouds.items() if v in ok}, ok) if clouds else None
+        cp = (container_points({v: c for v, c in clouds.items() if v in ok}, ok, frames=posed)
+              if clouds else None)
         has_pts = cp is not None and len(cp.points) > 0
         observed.append(FrameObservation(
             cameras={v: posed[v].camera for v in ok}, masks={v: r.mask for v, r in ok.items()},
@@ -573,19 +649,63 @@ def _row(rid: str, capacity: dict | None, audio: dict, mass_kg: float | None) ->
     return row
 
 
+class _ThreadLimits:
+    """Every thread pool of the process (torch, OpenCV, OpenBLAS, OpenMP: Open3D's and
+    scikit-learn's) held at ``n`` threads while a recording is processed.
+
+    The same in the parent (serial runs) and in each Dask worker: two workers on two cores each
+    running pools of two threads would oversubscribe the cores, and a BLAS reduction split over
+    another number of threads sums in another order, so serial and parallel runs would not
+    compute alike."""
+
+    def __init__(self, n: int):
+        self.n = max(1, int(n))
+        self._pools = None
+        self._undo: list = []
+
+    def __enter__(self):
+        try:
+            import torch
+
+            self._undo.append((torch.set_num_threads, torch.get_num_threads()))
+            torch.set_num_threads(self.n)
+        except ImportError:
+            pass
+        try:
+            import cv2
+
+            self._undo.append((cv2.setNumThreads, cv2.getNumThreads()))
+            cv2.setNumThreads(self.n)
+        except ImportError:
+            pass
+        try:  # a requirement of scikit-learn
+            from threadpoolctl import threadpool_limits
+
+            self._pools = threadpool_limits(limits=self.n)
+        except ImportError:
+            self._pools = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._pools is not None:
+            self._pools.restore_original_limits()
+        for setter, before in reversed(self._undo):
+            setter(before)
+        self._undo.clear()
+
+
 def process_recording(root: str | Path, rid: str, config: PipelineConfig) -> RecordingResult:
     """Everything for one recording, opened afresh (never raises for bad input: a recording that
-    cannot be opened comes back with ``error`` set and a row of -1)."""
+    cannot be opened comes back with ``error`` set and a row of -1); every thread pool is held at
+    ``config.threads`` meanwhile (:class:`_ThreadLimits`)."""
+    t0 = time.perf_counter()
+    with _ThreadLimits(config.threads):
+        return _process(Path(root), rid, config, t0)
+
+
+def _process(root: Path, rid: str, config: PipelineConfig, t0: float) -> RecordingResult:
     from .ccm import RecordingError, open_recording
 
-    t0 = time.perf_counter()
-    root = Path(root)
-    try:
-        import torch
-
-        torch.set_num_threads(max(1, int(config.threads)))
-    except ImportError:
-        pass
     try:
         rec = open_recording(root, rid)
     except RecordingError as e:
@@ -664,7 +784,7 @@ def _execute_dask(jobs, root, config, on_done, *, keys: dict[str, str], workers:
         futures = {client.submit(process_recording, str(root), rid, config, key=f"fillmass-{rid}-{keys[rid][:16]}",
                                  pure=False): rid for rid in jobs}
         for fut in as_completed(futures):
-            rid = futures[fut]
+            rid = futures.pop(fut)  # released once read: a worker keeps a result while a future holds it
             try:
                 res = fut.result()
             except KilledWorker as e:

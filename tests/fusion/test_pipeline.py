@@ -1,5 +1,5 @@
-"""``fillmass estimate``: the submission CSV, the cache (re-run, corrupt entry, SIGKILL), the
-lock, bad recordings, and Dask runs (2 local workers; a worker killed mid-task)."""
+"""``fillmass estimate``: the submission CSV, the cache (re-run, corrupt entries, SIGKILL at five
+points), the lock, bad recordings, and Dask runs (2 local workers; workers killed mid-task)."""
 
 import csv
 import json
@@ -131,36 +131,149 @@ def test_bad_recordings_are_reported_and_never_reuse_another_recordings_data(tin
             {c: v for c, v in ref[i].items() if c != "Execution time"}
 
 
-def test_sigkill_at_several_points_then_rerun_finishes_only_the_rest(tiny_set, audio_model, clean_run, tmp_path):
-    """Kill -9 during start-up, after the first and after the third cached recording; each
-    restart keeps what was cached and the last one computes only the rest."""
-    out = tmp_path / "s.csv"
-    cache = tmp_path / "s.csv.cache"
-    cmd = [sys.executable, "-m", "fusion.cli", "estimate", str(tiny_set), "--out", str(out),
-           "--audio-model", str(audio_model), "--no-progress"]
+# A `fillmass estimate` that stops at a named point and waits there to be killed: the point's
+# n-th call writes the marker file (the child's pid) and sleeps. Where a file is being written
+# (a cache entry, the CSV), half of it is in its temporary file when the child stops.
+_PAUSING_CHILD = r"""
+import os, sys, time
+from pathlib import Path
+import fusion.pipeline as p, fusion.scores as sc
+
+point, n, marker = os.environ["PAUSE_POINT"], int(os.environ["PAUSE_N"]), Path(os.environ["PAUSE_MARKER"])
+calls = [0]
+
+def reached():
+    calls[0] += 1
+    return calls[0] == n
+
+def pause():
+    marker.write_text(str(os.getpid()))
+    time.sleep(600)
+
+def before(owner, name):
+    f = getattr(owner, name)
+    def g(*a, **k):
+        if reached():
+            pause()
+        return f(*a, **k)
+    setattr(owner, name, g)
+
+def after(owner, name):
+    f = getattr(owner, name)
+    def g(*a, **k):
+        r = f(*a, **k)
+        if reached():
+            pause()
+        return r
+    setattr(owner, name, g)
+
+def half_written(module):
+    f = module.write_atomic
+    def g(path, write):
+        def w(tmp):
+            write(tmp)
+            if reached():
+                data = tmp.read_bytes()
+                tmp.write_bytes(data[: len(data) // 2])
+                pause()
+        return f(path, w)
+    module.write_atomic = g
+
+if point == "recording":  # in the middle of a recording: its capacity done, its sound next
+    before(p, "_audio")
+elif point == "cache-write":
+    half_written(p)
+elif point == "between":  # an entry renamed into place, the next recording not started
+    after(p.ResultCache, "put")
+elif point == "csv":
+    half_written(sc)
+elif point == "random":  # kill -9 from a timer, n ms after the first recording starts
+    import signal, threading
+    f = p.process_recording
+    def g(*a, **k):
+        if not calls[0]:
+            calls[0] = 1
+            threading.Timer(n / 1000, os.kill, (os.getpid(), signal.SIGKILL)).start()
+        return f(*a, **k)
+    p.process_recording = g
+    def gate(*a, **k):  # the timer strikes before the run could complete
+        time.sleep(600)
+    p.write_submission = gate
+from fusion.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _pausing_run(cmd_args: list[str], point: str, n: int, marker: Path) -> subprocess.Popen:
+    env = {**os.environ, "PAUSE_POINT": point, "PAUSE_N": str(n), "PAUSE_MARKER": str(marker)}
+    marker.unlink(missing_ok=True)
+    return subprocess.Popen([sys.executable, "-c", _PAUSING_CHILD, *cmd_args], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _wait_for(marker: Path, proc: subprocess.Popen, what: str, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not marker.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended before {what}: {proc.stderr.read().decode()[-2000:]}")
+        assert time.monotonic() < deadline, f"{what} not reached in {timeout} s"
+        time.sleep(0.01)
+
+
+def _entries(cache: Path) -> list[str]:
+    return sorted(p.stem for p in cache.glob("*.json"))
+
+
+def test_sigkill_at_every_stage_then_rerun_finishes_only_the_rest(tiny_set, audio_model, clean_run, tmp_path,
+                                                                 capsys):
+    """kill -9 in the middle of a recording (while a second run on the same output is refused),
+    half-way through a cache entry's write, between two recordings, at a random moment (0-2 s
+    after the run's first recording starts) and half-way through the CSV's write. After each kill every entry visible is whole and the CSV absent,
+    and the next run is not blocked by the dead one's lock; the last run computes nothing more
+    and gives the clean run's CSV. Which recording each point strikes, and the moment, are
+    drawn at random (FILLMASS_TEST_KILL_SEED replays a draw)."""
+    import random
+
+    seed = int(os.environ.get("FILLMASS_TEST_KILL_SEED", random.randrange(1 << 30)))
+    rng = random.Random(seed)
+    out, cache, marker = tmp_path / "s.csv", tmp_path / "s.csv.cache", tmp_path / "paused"
+    args = ["estimate", str(tiny_set), "--out", str(out), "--audio-model", str(audio_model), "--no-progress"]
+    plan = [("recording", rng.randint(1, 3)), ("cache-write", 1), ("between", 1), ("random", rng.randint(0, 2000)),
+            ("csv", 1)]
     done: list[str] = []
-    for point in ("start-up", 1, 3):
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.monotonic() + 120
-        if point == "start-up":
-            time.sleep(0.3)
+    for point, n in plan:
+        why = f"kill {point} ({n}), seed {seed}"
+        if point == "random":  # the child kills itself n ms after its first recording starts
+            proc = _pausing_run(args, point, n, marker)
+            assert proc.wait(timeout=180) == -signal.SIGKILL, why
         else:
-            while len(list(cache.glob("*.json"))) < point:
-                assert proc.poll() is None, f"the run ended before {point} recording(s) were cached"
-                assert time.monotonic() < deadline
-                time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
+            proc = _pausing_run(args, point, n, marker)
+            _wait_for(marker, proc, why)
+        if point == "recording":  # meanwhile, a second run on the same output is refused
+            assert main(args) == 2, why
+            err = capsys.readouterr().err
+            assert "another `fillmass estimate`" in err and f"pid {proc.pid}" in err, err
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        now = sorted(p.stem for p in cache.glob("*.json"))
-        assert set(done) <= set(now) and len(now) < N, f"kill at {point}: {len(now)} of {N} cached"
+        now = _entries(cache)
+        assert set(done) <= set(now), why
+        for rid in now:  # every entry visible is whole
+            json.loads((cache / f"{rid}.json").read_text())
+        expected = {"recording": n - 1, "cache-write": 0, "between": 1}.get(point)
+        if expected is not None:
+            assert len(now) - len(done) == expected, f"{why}: {len(done)} -> {len(now)} entries"
+        if point == "cache-write":
+            assert list(cache.glob(".*.tmp")), why  # the half-written entry, in its temporary file
+        if point == "csv":
+            assert len(now) == N and list(tmp_path.glob(".s.csv.*.tmp")), why
+        assert not out.exists(), why  # the CSV is written once, whole, at the end
         done = now
-        assert not out.exists()  # the CSV is written once, at the end
-    assert len(done) >= 3
     assert _estimate(tiny_set, out, audio_model) == 0
     rep = _report(out)
-    assert sorted(rep["cached"]) == done and rep["corrupt"] == []
-    assert sorted(rep["computed"]) == sorted(set(f"{i:06d}" for i in range(N)) - set(done))
-    assert _rows_without_time(out) == _rows_without_time(clean_run)
+    assert sorted(rep["cached"]) == done and rep["corrupt"] == [], seed
+    assert rep["computed"] == [], seed  # the CSV kill came after the last recording
+    assert _rows_without_time(out) == _rows_without_time(clean_run), seed
     assert not list(cache.glob(".*.tmp")) and not list(tmp_path.glob(".s.csv.*.tmp"))
 
 
@@ -171,38 +284,69 @@ def test_two_local_dask_workers_give_the_serial_csv(tiny_set, audio_model, clean
     assert _rows_without_time(out) == _rows_without_time(clean_run)
 
 
-def test_a_worker_killed_mid_task_is_retried_and_the_run_completes(tiny_set, audio_model, clean_run, tmp_path):
-    """An existing cluster (--scheduler, 127.0.0.1): the test kills the worker process running a
-    recording; the nanny restarts it, the scheduler reschedules the recording."""
+def test_workers_killed_at_several_points_are_replaced_and_each_run_completes(tiny_set, audio_model, clean_run,
+                                                                              tmp_path):
+    """An existing cluster (--scheduler, 127.0.0.1) of two workers. Two runs; in each the test
+    kill -9s worker processes while they run recordings: one as the first recordings start,
+    then both at once when k results are in (k drawn at random). The nannies restart them, the
+    scheduler reschedules their recordings, and each run's CSV is the clean one's."""
+    import random
     import threading
 
     from distributed import Client, LocalCluster
 
     from fusion.pipeline import PipelineConfig, run_pipeline
 
+    seed = int(os.environ.get("FILLMASS_TEST_KILL_SEED", random.randrange(1 << 30)))
+    rng = random.Random(seed)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=None) as cluster, Client(cluster) as client:
-        out = tmp_path / "s.csv"
-        box = {}
-        t = threading.Thread(target=lambda: box.setdefault("rep", run_pipeline(
-            tiny_set, out, PipelineConfig(audio_model=audio_model), scheduler=cluster.scheduler_address,
-            progress=False, log=lambda s: None)))
-        t.start()
-        killed = None
-        deadline = time.monotonic() + 120
-        while killed is None and time.monotonic() < deadline and t.is_alive():
-            for addr, keys in client.processing().items():
-                if any(str(k).startswith("fillmass-") for k in keys):
-                    pid = client.run(os.getpid, workers=[addr])[addr]
-                    os.kill(pid, signal.SIGKILL)
-                    killed = (addr, keys)
-                    break
-            time.sleep(0.02)
-        t.join(timeout=300)
-        assert killed is not None, "no task was seen running"
-        rep = box["rep"]
-    assert not rep.bad and len(rep.computed) == N
+        for i, (when, victims) in enumerate(((0, 1), (rng.randint(1, N - 3), 2))):
+            why = f"run {i}: kill {victims} worker(s) after {when} results, seed {seed}"
+            out = tmp_path / f"s{i}.csv"
+            box = {}
+            t = threading.Thread(target=lambda: box.setdefault("rep", run_pipeline(
+                tiny_set, out, PipelineConfig(audio_model=audio_model), scheduler=cluster.scheduler_address,
+                progress=False, log=lambda s: None)))
+            t.start()
+            killed = []
+            deadline = time.monotonic() + 120
+            while not killed and time.monotonic() < deadline and t.is_alive():
+                if len(_entries(out.with_name(out.name + ".cache"))) >= when:
+                    busy = [a for a, keys in client.processing().items()
+                            if any(str(k).startswith("fillmass-") for k in keys)]
+                    if len(busy) >= victims:
+                        for pid in client.run(os.getpid, workers=busy[:victims]).values():
+                            os.kill(pid, signal.SIGKILL)
+                        killed = busy[:victims]
+                time.sleep(0.01)
+            t.join(timeout=300)
+            assert killed, f"{why}: no recording was seen running"
+            rep = box["rep"]
+            assert not rep.bad and len(rep.computed) == N, (why, rep.bad)
+            assert _rows_without_time(out) == _rows_without_time(clean_run), why
+            client.wait_for_workers(2, timeout=120)
+
+
+def test_cache_entries_that_are_not_files_are_reported_and_replaced(clean_run, tiny_set, audio_model, tmp_path,
+                                                                     capsys):
+    """An entry that is a folder, a dangling link or empty: reported as corrupt, recomputed and
+    written over; the CSV is the clean one's."""
+    out, cache = tmp_path / "s.csv", tmp_path / "s.csv.cache"
+    shutil.copytree(clean_run.with_name(clean_run.name + ".cache"), cache)
+    (cache / "000001.json").unlink()
+    (cache / "000001.json").mkdir()
+    (cache / "000001.json" / "x").write_text("inside")
+    (cache / "000003.json").unlink()
+    (cache / "000003.json").symlink_to(tmp_path / "nowhere")
+    (cache / "000005.json").write_text("")
+    assert _estimate(tiny_set, out, audio_model) == 0
+    err = capsys.readouterr().err
+    assert "000001.json: not a regular file" in err and "000005.json: unreadable" in err, err
+    rep = _report(out)  # (an edit of the estimators' code meanwhile would recompute the others too)
+    assert sorted(rep["corrupt"]) == ["000001", "000003", "000005"] and set(rep["corrupt"]) <= set(rep["computed"])
     assert _rows_without_time(out) == _rows_without_time(clean_run)
+    assert all((cache / f"{i:06d}.json").is_file() and not (cache / f"{i:06d}.json").is_symlink() for i in range(N))
 
 
 def test_estimate_refuses_a_bad_scheduler_address_and_root(tiny_set, audio_model, tmp_path, capsys):
