@@ -41,12 +41,10 @@ class Fit:
 
     def run(self) -> int:
         from .ccm import RecordingError
-        from .compare import fit_root, write_fit_csv
+        from .compare import write_fit_csv
 
         try:
-            rep = fit_root(self.root, estimators=self.estimators, ids=self.id or None, masks=self.masks,
-                           mask_dir=self.masks_dir, frames=self.frames, box_capacity=self.box_capacity,
-                           progress=self.progress)
+            rep = _fit_root(self, self.estimators)
         except (RecordingError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -60,6 +58,14 @@ class Fit:
         print(f"{len(rep.fits)} recording(s): {n_ok} fitted, {len(rep.bad)} skipped; {rep.seconds:.1f} s")
         print(f"wrote {self.out}")
         return 0 if n_ok else 1
+
+
+def _fit_root(cmd: "Fit | Compare", estimators: tuple[str, ...]):
+    """``fusion.compare.fit_root`` with a command's options."""
+    from .compare import fit_root
+
+    return fit_root(cmd.root, estimators=estimators, ids=cmd.id or None, masks=cmd.masks, mask_dir=cmd.masks_dir,
+                    frames=cmd.frames, box_capacity=cmd.box_capacity, progress=cmd.progress)
 
 
 def _print_failures(rep) -> None:
@@ -110,7 +116,7 @@ class Compare:
         from recon.capacity import ESTIMATORS
 
         from .ccm import RecordingError, read_annotations
-        from .compare import compare_estimates, container_kinds, fit_root, write_comparison, write_fit_csv
+        from .compare import compare_estimates, container_kinds, write_comparison, write_fit_csv
 
         estimators = tuple(self.estimators) or ESTIMATORS
         ann_path = self.annotation or (self.root / "annotation.csv")
@@ -118,9 +124,7 @@ class Compare:
         try:
             if self.annotation is not None or ann_path.is_file():
                 truth = read_annotations(ann_path)  # read first: a bad file stops before the long part
-            rep = fit_root(self.root, estimators=estimators, ids=self.id or None, masks=self.masks,
-                           mask_dir=self.masks_dir, frames=self.frames, box_capacity=self.box_capacity,
-                           progress=self.progress)
+            rep = _fit_root(self, estimators)
         except (RecordingError, ValueError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
