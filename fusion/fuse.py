@@ -139,7 +139,7 @@ def _camera_checks(frames: Mapping[str, ViewFrame], plane: Plane) -> dict[str, s
 def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConfig(),
                given: Mapping[str, np.ndarray | None] | None = None) -> FuseResult:
     """Clouds, table plane, masks, fused scene, container points and view-4 pose of one frame."""
-    from recon.masks import container_points, segment_container, visual_hull
+    from recon.masks import MaskResult, container_points, segment_container, visual_hull
     from recon.pointfusion import FusionConfig, Roi, fuse_clouds
 
     t0 = time.perf_counter()
@@ -200,13 +200,9 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
                                   plane=plane, given=given, maskrcnn_weights=config.maskrcnn_weights,
                                   clouds=clouds)
     except Exception as e:  # a segmenter that cannot run (no weights) fails the masks, not the run
-        from recon.masks import MaskResult
-
         masks = {n: MaskResult(n, "rgb", None, "failed", f"{type(e).__name__}: {e}") for n in seg_frames}
     for n in frames:
         if n not in masks:
-            from recon.masks import MaskResult
-
             why = report["views"].get(n, {}).get("reason") or "not segmented"
             masks[n] = MaskResult(n, "rgb", None, "failed", why)
     report["segmenter"] = {"method": config.masks,
@@ -261,7 +257,6 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
     for n, rr in reg_report.items():
         if not rr.get("trusted") or not len(cp) or frames[n].depth is None:
             continue
-        from recon.masks import MaskResult
         from recon.registration import posed_camera, project_points_mask
 
         pose = np.asarray(rr["pose_camera_to_world"], dtype=np.float64)
