@@ -2,6 +2,7 @@
 
     python bench/bench_fusion.py SET [SET ...] [--frame 1] [--limit N] [--ids 000003 ...]
                                  [--per-view] [--per-recording] [--dump DIR] [--register]
+                                 [--no-timing] [--no-transparent] [--seg 'work_width=0,hand_reach=0']
 
 Each SET is a folder written by ``fillmass synth`` (its ``_gt/`` is read here, never by the
 estimators). Printed per set:
@@ -16,6 +17,10 @@ estimators). Printed per set:
 - times per frame: back-projection (bare numpy, Open3D, ``view_cloud``), fusion of the three
   fixed views, the segmenter and the container points when the caller passes its clouds (as the
   pipeline does) and when the segmenter back-projects itself;
+- per stage of one frame's fusion as the pipeline runs it (clouds of the 3 fixed views, table
+  plane, masks given the clouds, container points) and their sum, in wall and CPU seconds
+  (``time.process_time``: all threads of this process; on a shared machine the wall time grows
+  with the load average, printed with it);
 - with ``--register`` the worn view's pose errors.
 
 ``--dump DIR`` writes, per recording, the rgb of each view with the depth mask (green) and the
@@ -126,6 +131,9 @@ def main() -> int:
     ap.add_argument("--register", action="store_true")
     ap.add_argument("--points", default="", help="container_points options, e.g. 'erode=3,min_confidence=0.5'")
     ap.add_argument("--no-timing", action="store_true", help="skip the back-projection timings")
+    ap.add_argument("--no-transparent", action="store_true",
+                    help="skip recon.transparent's stage after the depth segmenter (to compare the segmenter alone)")
+    ap.add_argument("--seg", default="", help="DepthSegmenterConfig options, e.g. 'work_width=0,print_area=0.0'")
     a = ap.parse_args()
     for kv in filter(None, a.points.split(",")):
         k, v = kv.split("=")
@@ -137,7 +145,13 @@ def main() -> int:
     from fusion.ccm import list_recordings
     from fusion.fuse import view_frames
     from recon.clouds import CloudConfig, fit_table_plane, view_cloud
-    from recon.masks import container_points, mask_iou, segment_container
+    from recon.masks import DepthSegmenterConfig, container_points, mask_iou, segment_container
+
+    seg_kw = {}
+    for kv in filter(None, a.seg.split(",")):
+        k, v = kv.split("=")
+        seg_kw[k.strip()] = float(v) if "." in v or "e" in v else int(v)
+    seg_cfg = DepthSegmenterConfig(**seg_kw)
     from recon.pointfusion import FusionConfig, fuse_clouds
 
     print(f"cores: {os.cpu_count()}, frame {a.frame}, stride {a.stride}")
@@ -150,6 +164,7 @@ def main() -> int:
         dist = {"depth": [], "gt": []}
         within = {"depth": [], "gt": []}
         t = defaultdict(list)
+        stage: dict[str, list] = defaultdict(list)
         reg = []
         recs = list_recordings(root).recordings
         if a.ids:
@@ -164,8 +179,10 @@ def main() -> int:
             frames, _ = view_frames(rec, a.frame)
             posed = {n: f for n, f in frames.items() if f.camera is not None and f.depth is not None}
             t0 = time.perf_counter()
+            c0 = time.process_time()
             clouds = {n: view_cloud(f, config=CloudConfig(stride=a.stride)) for n, f in posed.items()}
             t1 = time.perf_counter()
+            stage["clouds"].append((t1 - t0, time.process_time() - c0))
             fuse_clouds(clouds, config=FusionConfig(voxel=0.005))
             t["view_cloud"].append(t1 - t0)
             t["fusion"].append(time.perf_counter() - t0)
@@ -180,17 +197,25 @@ def main() -> int:
                 t["bare"].append(time.perf_counter() - t5)
             P = np.concatenate([c.points for c in clouds.values()])
             N = np.concatenate([c.normals for c in clouds.values()])
+            t8, c8 = time.perf_counter(), time.process_time()
             try:
                 pl = fit_table_plane(P, N)
             except Exception as e:  # noqa: BLE001 - a bench reports and goes on
                 print(f"  {rec.id}: no table plane ({e})")
                 continue
-            t4 = time.perf_counter()
-            masks = segment_container(posed, method="depth", plane=pl, clouds=clouds)
+            stage["plane"].append((time.perf_counter() - t8, time.process_time() - c8))
+            t4, c4 = time.perf_counter(), time.process_time()
+            if a.no_transparent:
+                from recon.masks import segment_depth
+
+                masks = segment_depth(posed, pl, config=seg_cfg, clouds=clouds, transparent=None)
+            else:
+                masks = segment_container(posed, method="depth", plane=pl, clouds=clouds, depth_config=seg_cfg)
             t["masks_given_clouds"].append(time.perf_counter() - t4)
+            stage["masks"].append((time.perf_counter() - t4, time.process_time() - c4))
             if not a.no_timing:
                 t6 = time.perf_counter()
-                segment_container(posed, method="depth", plane=pl)
+                segment_container(posed, method="depth", plane=pl, depth_config=seg_cfg)
                 t["masks_alone"].append(time.perf_counter() - t6)
             gt_masks = {}
             row = []
@@ -208,10 +233,11 @@ def main() -> int:
             T = np.load(gt_dir / "container_poses.npy")[a.frame]
             dd = {}
             for key, ms in (("depth", masks), ("gt", gt_masks)):
-                t7 = time.perf_counter()
+                t7, c7 = time.perf_counter(), time.process_time()
                 cp = container_points(clouds, ms, voxel=0.003, frames=posed, **CP_KW)
                 if key == "depth":
                     t["container_points"].append(time.perf_counter() - t7)
+                    stage["container_points"].append((time.perf_counter() - t7, time.process_time() - c7))
                 if len(cp):
                     local = (cp.points - T[:3, 3]) @ T[:3, :3]
                     d = surface_distance(solid, local)
@@ -263,6 +289,18 @@ def main() -> int:
         else:
             print(f"  depth segmenter given the clouds {_med(t['masks_given_clouds']):.3f} s; container points "
                   f"{_med(t['container_points']):.3f} s (median per frame)")
+        names = ("clouds", "plane", "masks", "container_points")
+        n_ok = min(len(stage[k]) for k in names)
+        if n_ok:
+            S = {k: np.asarray(stage[k][:n_ok]) for k in names}
+            tot = sum(S.values())
+            print(f"  one frame's fusion, stride {a.stride} (median per frame over {n_ok}; wall / CPU s; "
+                  f"load average {os.getloadavg()[0]:.1f}):")
+            print("  | stage | wall s | CPU s |")
+            print("  |---|---|---|")
+            for k in names:
+                print(f"  | {k} | {np.median(S[k][:, 0]):.3f} | {np.median(S[k][:, 1]):.3f} |")
+            print(f"  | total | {np.median(tot[:, 0]):.3f} | {np.median(tot[:, 1]):.3f} |")
         if reg:
             ok = [x[0] <= 2.0 and x[1] <= 0.01 for x in reg]
             print(f"  view-4 pose within 2 deg / 1 cm: {sum(ok)} of {len(reg)}; trusted {sum(x[4] for x in reg)}; "

@@ -192,7 +192,11 @@ class Plane:
 
     def height(self, points: np.ndarray) -> np.ndarray:
         """(n,) float: signed height of points ``(n, 3)`` above the plane (m)."""
-        return np.asarray(points, dtype=np.float64).reshape(-1, 3) @ self.normal - self.offset
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = self.normal
+        # Not ``p @ n``: BLAS threads this small product, which on a loaded machine spends more
+        # CPU time waiting than computing.
+        return p[:, 0] * n[0] + p[:, 1] * n[1] + p[:, 2] * n[2] - self.offset
 
     @property
     def tilt_deg(self) -> float:
@@ -239,7 +243,31 @@ class PlaneNotFoundError(RuntimeError):
     """No plane with enough support within the allowed tilt."""
 
 
-_RAY_CACHE: dict[tuple, np.ndarray] = {}
+_RAY_CACHE: dict[tuple, np.ndarray] = {}  # least recently used first
+_RAY_CACHE_SIZE = 8
+"""Imagers whose rays are kept (a CCM recording's three posed rgb imagers, a few strides): at
+1280x720 one entry is 7.4 MB, and a worker sees a new calibration with every few recordings."""
+
+
+def rotate(p: np.ndarray, R: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+    """``p @ R.T (+ t)`` for points ``(..., 3)``, in the points' dtype.
+
+    A plain matrix product: with BLAS held at one thread, as ``fillmass estimate`` holds it in
+    every process, it is 2.5-3.4x cheaper than three multiply-adds per column (921,600 points:
+    9 against 32 ms in float32, 21 against 52 ms in float64). With BLAS on all its threads on a
+    loaded machine the product can cost more CPU than that: hold the thread pools at one
+    (``threadpoolctl``) in batch work.
+    """
+    R = np.asarray(R, dtype=p.dtype)
+    out = p @ R.T
+    if t is not None:
+        out += np.asarray(t, dtype=p.dtype)
+    return out
+
+
+def _dot3(p: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """``p @ n`` for points ``(m, 3)`` and one ``(3,)`` vector (see :func:`rotate`)."""
+    return p @ np.asarray(n)
 
 
 def camera_rays(intrinsics: Intrinsics, stride: int = 1) -> np.ndarray:
@@ -251,14 +279,14 @@ def camera_rays(intrinsics: Intrinsics, stride: int = 1) -> np.ndarray:
         ``x / z, y / z`` of each pixel's ray in the camera frame.
     """
     key = (intrinsics.K.tobytes(), intrinsics.dist.tobytes(), intrinsics.width, intrinsics.height, stride)
-    xy = _RAY_CACHE.get(key)
+    xy = _RAY_CACHE.pop(key, None)
     if xy is None:
         v, u = np.mgrid[0 : intrinsics.height : stride, 0 : intrinsics.width : stride]
         uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
         xy = intrinsics.pixels_to_normalised(uv).reshape(v.shape + (2,)).astype(np.float32)
-        if len(_RAY_CACHE) > 32:
-            _RAY_CACHE.clear()
-        _RAY_CACHE[key] = xy
+        while len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
+            del _RAY_CACHE[next(iter(_RAY_CACHE))]
+    _RAY_CACHE[key] = xy  # (re)inserted last: the most recently used
     return xy
 
 
@@ -378,7 +406,7 @@ def view_cloud(
         ir_intr = frame.ir1_camera.intrinsics if frame.ir1_camera is not None else None
         if ir_intr is not None and frame.ir1.shape[:2] == (ir_intr.height, ir_intr.width):
             T = frame.rgb_to_ir1.astype(np.float32)
-            p_ir = pc.astype(np.float32) @ T[:3, :3].T + T[:3, 3]
+            p_ir = rotate(pc.astype(np.float32), T[:3, :3], T[:3, 3])
             with np.errstate(divide="ignore", invalid="ignore"):
                 xy_ir = p_ir[:, :2] / p_ir[:, 2:3]
             if ir_intr.has_distortion:
@@ -400,8 +428,8 @@ def view_cloud(
     if pose is None and frame.camera is not None:
         pose = frame.camera.camera_to_world
     if pose is not None:
-        pts = pc @ pose[:3, :3].T + pose[:3, 3]
-        nc = nc @ pose[:3, :3].T
+        pts = rotate(pc, pose[:3, :3], pose[:3, 3])
+        nc = rotate(nc, pose[:3, :3])
         origin = pose[:3, 3].copy()
         where: Literal["world", "camera"] = "world"
     else:
@@ -481,19 +509,19 @@ def fit_planes(
         dist = np.abs(q @ n.T - d)  # (m, k)
         score = (dist < threshold).sum(axis=0)
         best = int(np.argmax(score))
-        inl = np.abs(pts[remaining] @ n[best] - d[best]) < threshold
+        inl = np.abs(_dot3(pts[remaining], n[best]) - d[best]) < threshold
         if inl.sum() < min_inliers:
             break
         nn, dd = _refine(pts[remaining], inl)
         for _ in range(2):
-            inl = np.abs(pts[remaining] @ nn - dd) < threshold
+            inl = np.abs(_dot3(pts[remaining], nn) - dd) < threshold
             if inl.sum() < 3:
                 break
             nn, dd = _refine(pts[remaining], inl)
         if abs(nn @ up) < cos_tilt or inl.sum() < min_inliers:
             remaining = remaining[~inl]
             continue
-        r = pts[remaining[inl]] @ nn - dd
+        r = _dot3(pts[remaining[inl]], nn) - dd
         planes.append(Plane(normal=nn, offset=dd, inlier_rms=float(np.sqrt(np.mean(r * r))),
                             n_inliers=int(inl.sum())))
         remaining = remaining[~inl]
@@ -584,7 +612,7 @@ def fit_table_plane(
         support = int(near.sum())
         if support > best_support and inl.sum() >= 3:
             n, d = _refine(pts, inl)
-            r = pts[inl] @ n - d
+            r = _dot3(pts[inl], n) - d
             pl = Plane(normal=n, offset=d, inlier_rms=float(np.sqrt(np.mean(r * r))), n_inliers=int(inl.sum()))
             best, best_support = pl, support
     if best is None or best_support < min_inliers:

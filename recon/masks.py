@@ -30,10 +30,15 @@ The ``depth`` segmenter (the default, no learned weights) works on the registere
    cluster (its container merged with the torso or a wall) takes its pixels whose points lie
    within 1.5 cm of the other views' object points;
 4. the region grows back over the depth-edge pixels on its side of the jump, and becomes its
-   convex hull (container outlines are nearly convex in the image) less the hand: the skin
-   blobs that reach out of the hull (fingers join the palm and arm outside the outline, while
-   skin-coloured print lies inside it) and, on an opaque container, the pixels whose depth
-   lies more than 3 cm behind it (the background seen through a handle);
+   convex hull (container outlines are nearly convex in the image) less the hand and, on an
+   opaque container, the pixels whose depth lies more than 3 cm behind it (the background
+   seen through a handle). The hand is told from skin-coloured print by geometry and colour
+   contrast: a skin blob not within the hull is the hand when it reaches more than 3 px (at
+   640 wide) beyond the hull (the palm and forearm lie outside the outline, while print on
+   the outline spills over it by the 1-2 px of mixed pixels only), or when its colour is
+   close to that of its surroundings inside the hull (the skin test finds a finger in pieces,
+   and the rest of the finger, shaded skin, surrounds each piece; print differs from the
+   container around it);
 5. rgb outline: the depth outline sits a few pixels off the rgb one (the stereo window's
    ramps, the depth-to-rgb registration; on the real CCM id12 box 38 px at 1280 wide). A
    shift of the mask (up to 3 % of the width) is taken when it puts the outline on clearly
@@ -43,20 +48,31 @@ The ``depth`` segmenter (the default, no learned weights) works on the registere
    background. When the mask was shifted, :attr:`MaskResult.depth_mask` keeps where the
    container's depth lies, for :func:`container_points`.
 
+Resolution: steps 1-4 run on a working grid about 640 px wide whatever the input (a 1280x720
+CCM frame at every 2nd pixel: depth subsampled, never averaged across the outline or invalid
+pixels; rgb area-averaged; the camera scaled to that grid), where the pixel sizes above were
+tuned; the mask then comes back to full resolution and step 5 snaps it on the full-resolution
+rgb. At 1280x720 this halves the segmenter's time and the thresholds in pixels mean the same
+thing at every resolution (``DepthSegmenterConfig.work_width``).
+
 Hand and arm, in short: skin colour cuts the hand out of the depth regions (step 1), skin
-blobs reaching out of the outline are removed from it (step 4) and are certain background for
-GrabCut (step 5); the sleeved forearm is left out by geometry (step 3: it does not touch the
-container in 3D; the hand between them was cut), and :func:`container_points` drops what the
-other views see, at its depth, outside their masks. IR is not used by the segmenter (not
-tried yet); :func:`recon.clouds.view_cloud` lowers the confidence of points on dark or
-saturated IR, which ``container_points(min_confidence=...)`` can drop.
+blobs reaching out of the outline, or continuing the shaded skin around them, are removed
+from it (step 4) and are certain background for GrabCut (step 5); the sleeved forearm is
+left out by geometry (step 3: it does not touch the container in 3D; the hand between them
+was cut), and :func:`container_points` drops what the other views see, at its depth, outside
+their masks. IR is not used by the segmenter (not tried yet); :func:`recon.clouds.view_cloud`
+lowers the confidence of points on dark or saturated IR, which
+``container_points(min_confidence=...)`` can drop. Not handled: a container whose colour
+passes the skin test all over (cut out like a hand: no region), and a pale hand that does not
+pass it (saturation below 0.2: it stays in the container's region and hull).
 
 Transparent containers: depth passes through glass, so step 1 finds only the rims, a
 container's filling and the surfaces behind; a region whose hull is mostly without depth or
-with depth behind it is taken for glass and its hull is kept whole (holes and the background
-seen through it included). This is where the segmenter is weakest: where no view finds the
-rims as an object-sized region the result says so (``status="failed"``) rather than guessing,
-and the hull of the rims often misses the glass's lower part.
+with depth behind it is taken for glass and its hull is kept whole. Then the see-through stage
+(:mod:`recon.transparent`, ``segment_depth(transparent=...)``) looks for what glass leaves in
+every posed view, a patch of depth holes that are not stereo shadows, carves the views' patches
+into a voxel blob above the table and, when one is found, replaces the masks with its
+projection (the reason says so); when none is found the result above stands and says why.
 
 Speed: a caller that already has the views' clouds (:func:`recon.clouds.view_cloud`, world
 frame) passes them (``clouds=``), or the dense world points (``world_points=``, as
@@ -73,9 +89,10 @@ from typing import Literal
 
 import numpy as np
 
-from calib.camera import Camera
+from calib.camera import Camera, Intrinsics
 
-from .clouds import ContainerPoints, Plane, ViewCloud, ViewFrame, camera_rays, depth_edges
+from .clouds import ContainerPoints, Plane, ViewCloud, ViewFrame, camera_rays, depth_edges, rotate
+from .transparent import TransparentConfig, apply_transparent
 
 __all__ = [
     "MaskResult",
@@ -268,6 +285,34 @@ class DepthSegmenterConfig:
         Step 5: search shifts up to ``align_max`` of the width; take one larger than
         ``align_min`` of the width that raises the mean (blurred) rgb edge strength along the
         outline by ``align_gain``.
+    print_area : float
+        Skin-coloured blobs smaller than this (m^2, at their depth) do not cut regions (step
+        1): print and highlights, not the hand. Off (0) by default: at 4e-4 it kept a
+        print-covered box whole in one full_a view (IoU 0.47 -> 0.93), but on the synthetic
+        recording of seed 5 the hand holding a red cup, found in small pieces, then no longer
+        parted the cup from the arm (IoU 0.93-1.0 -> 0.0-0.15).
+    hand_reach : int
+        Step 4: a skin blob is the hand only when part of it lies more than this many pixels
+        (at 640 wide) outside the hull: print on the outline spills over it by the mixed band
+        of 1-2 pixels only, the hand reaches out to the palm and forearm. 0: the earlier rule
+        (any blob not within the hull is the hand).
+    hand_contrast : float
+        Step 4: a skin blob that does not reach out is the hand all the same when its mean
+        colour (CIELAB a, b; OpenCV's 8-bit scale) is within this of its surroundings inside
+        the hull: the rest of the finger (shaded skin) around a piece the skin test found, not
+        a container's print. 0: off.
+    finger_gap : float
+        Step 4: skin pieces closer than this (m, at the object's depth) are one blob for that
+        test (the skin test finds a hand in pieces: a fingertip on the outline goes with its
+        palm beyond it). Off (0): on dev_a (seed 501) it lowered a box's view from 0.96 to 0.76
+        and did not bring back the fingers that ``hand_reach`` lets into the hull.
+    work_width : int
+        Steps 1-4 run on a working grid about this many pixels wide, whatever the input (a
+        1280x720 CCM frame is read at every 2nd pixel: the depth subsampled, never averaged
+        across invalid or far pixels, the rgb area-averaged, the camera scaled with it); step 5
+        snaps the mask on the full-resolution rgb. The pixel sizes above (kernels, margins) were
+        tuned at 640 wide, and a 1280x720 frame costs 4x the time for the same regions. 0: work at
+        the input resolution.
     """
 
     edge_jump: float = 0.008
@@ -312,6 +357,11 @@ class DepthSegmenterConfig:
     align_min: float = 0.012
     align_gain: float = 1.3
     cross_view_tolerance: float = 0.015
+    work_width: int = 640
+    print_area: float = 0.0
+    hand_reach: int = 3
+    finger_gap: float = 0.0
+    hand_contrast: float = 8.0
 
 
 def skin_mask(rgb: np.ndarray) -> np.ndarray:
@@ -332,6 +382,41 @@ class _Region:
     extent: float
     area: int
     score: float
+
+
+def _hand_sized(skin: np.ndarray, depth: np.ndarray, fx: float, min_area: float,
+                smooth: np.ndarray) -> np.ndarray:
+    """(h, w) bool: the skin that cuts depth regions: skin blobs (8-connected) except the small
+    ones (below ``min_area`` m^2 at their depth) that lie within a smooth surface.
+
+    A hand seen from 1-2 m shows 10-300 cm^2 of skin (fingers, palm, forearm); the skin-coloured
+    dots of a print are a few cm^2 each (2-5 cm^2 on the synthetic set of seed 503), and lie
+    inside the container's surface: ``smooth`` (valid depth, no depth edge) all around them.
+    A small blob on an outline (a print dot at the container's edge, a fingertip) still cuts:
+    there it may be all that parts the container from what lies behind.
+    """
+    import cv2
+
+    if min_area <= 0 or not skin.any():
+        return skin
+    n, cc, st, _ = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    z = np.where(np.isfinite(depth), depth, 0.0).ravel()
+    flat = cc.ravel()
+    zs = np.bincount(flat, weights=z, minlength=n)
+    zn = np.bincount(flat, weights=(z > 0).astype(np.float64), minlength=n)
+    zm = np.where(zn > 0, zs / np.maximum(zn, 1), np.inf)  # no depth: keep it as a cut
+    area = st[:, cv2.CC_STAT_AREA] * (zm / fx) ** 2
+    # Each blob's ring of neighbours (a 3x3 max of the labels: where two blobs are two pixels
+    # apart the larger label takes the ring, which only makes both more likely to cut).
+    grown = cv2.dilate(cc.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)
+    ring = (cc == 0) & (grown > 0)
+    rl = grown[ring]
+    bad = np.bincount(rl, weights=(~smooth[ring]).astype(np.float64), minlength=n)
+    tot = np.bincount(rl, minlength=n)
+    enclosed = bad <= 0.02 * np.maximum(tot, 1)
+    cut = ~((area < min_area) & enclosed)
+    cut[0] = False
+    return cut[cc]
 
 
 def _creases(pw: np.ndarray, k: int, deg: float) -> np.ndarray:
@@ -403,7 +488,7 @@ def world_grid(fr: ViewFrame, cloud: ViewCloud | None = None) -> np.ndarray:
     pc[..., 1] = xy[..., 1] * depth
     pc[..., 2] = depth
     Rw = cam.R.T.astype(np.float32)
-    return pc @ Rw.T + cam.center.astype(np.float32)
+    return rotate(pc, Rw, cam.center.astype(np.float32))
 
 
 def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list[Plane] = (),
@@ -414,7 +499,8 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
     h, w = depth.shape
     if pw is None:
         pw = world_grid(fr)
-    height = pw @ plane.normal.astype(np.float32) - np.float32(plane.offset)
+    nz = plane.normal.astype(np.float32)
+    height = pw[..., 0] * nz[0] + pw[..., 1] * nz[1] + pw[..., 2] * nz[2] - np.float32(plane.offset)
     # A grid scattered from a cloud lacks the pixels the cloud rejected: no depth for us either.
     valid = np.isfinite(depth) & np.isfinite(pw[..., 0])
     # The ramps span a given number of sensor pixels: scale the step with the resolution.
@@ -426,7 +512,11 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
     for wl in walls:
         with np.errstate(invalid="ignore"):
             low |= np.abs(pw @ wl.normal.astype(np.float32) - np.float32(wl.offset)) < cfg.wall_threshold
-    free = valid & ~edges & ~low & ~skin
+    # Skin cuts the hand out; small skin-coloured blobs (print, highlights) would only cut the
+    # container into pieces.
+    cut = (_hand_sized(skin, depth, fr.camera.K[0, 0], cfg.print_area, valid & ~edges)
+           if cfg.use_skin else skin)
+    free = valid & ~edges & ~low & ~cut
     n, lab, stats, _ = cv2.connectedComponentsWithStats(free.astype(np.uint8), connectivity=4)
     min_area = max(20, int(cfg.min_area * h * w))
     regions: list[_Region] = []
@@ -502,7 +592,7 @@ def _regions(fr: ViewFrame, plane: Plane, cfg: DepthSegmenterConfig, walls: list
         too_big = np.zeros(n0 + n2, bool)
         for j in range(1, n2):
             consider(n0 + j, lab, stats_all)
-    grow_ok = valid & ~low & ~skin
+    grow_ok = valid & ~low & ~cut
     return regions, lab, edges, depth, pw, grow_ok
 
 
@@ -628,16 +718,23 @@ def _align_to_rgb(m: np.ndarray, rgb: np.ndarray, cfg: DepthSegmenterConfig) -> 
     r = int(round(cfg.align_max * w))
     if r < 2:
         return m, (0, 0)
-    gray = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
-    g = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3))
-    # Spread the edges over the few pixels the depth outline may be off anyway (the stereo
-    # ramps), so that only a larger offset can win over no shift.
-    g = cv2.GaussianBlur(g, (0, 0), max(1.0, cfg.align_min * w / 3))
     ring = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)).astype(bool)
     ys, xs = np.nonzero(ring)
     if len(ys) < 20:
         return m, (0, 0)
+    # The edge map is needed only within the search range of the outline: filter that crop
+    # (with the filters' reach as margin, so the values are those of the whole image).
+    sigma = max(1.0, cfg.align_min * w / 3)
+    pad = r + int(np.ceil(4 * sigma + 4)) + 6
+    y0, y1 = max(0, ys.min() - pad), min(h, ys.max() + pad + 1)
+    x0, x1 = max(0, xs.min() - pad), min(w, xs.max() + pad + 1)
+    gray = cv2.cvtColor(np.ascontiguousarray(rgb[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
+    gc = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3))
+    # Spread the edges over the few pixels the depth outline may be off anyway (the stereo
+    # ramps), so that only a larger offset can win over no shift.
+    g = np.zeros((h, w), np.float32)
+    g[y0:y1, x0:x1] = cv2.GaussianBlur(gc, (0, 0), sigma)
     if len(ys) > 3000:
         ys, xs = ys[:: len(ys) // 3000 + 1], xs[:: len(xs) // 3000 + 1]
 
@@ -731,8 +828,64 @@ def _rgb_refine(m: np.ndarray, fr: ViewFrame, hand: np.ndarray, cfg: DepthSegmen
     return out
 
 
+def _working_frame(fr: ViewFrame, width: int) -> tuple[ViewFrame, int]:
+    """The view on a grid about ``width`` px wide (every ``f``-th pixel) and the factor ``f``.
+
+    The depth is subsampled, not averaged: an average would mix the object with the background
+    at every outline (flying points) and spread invalid pixels. The camera matrix is scaled for
+    that grid (working pixel ``i`` is full pixel ``f i``; ``Intrinsics.scaled`` centres its
+    pixels for an area average instead). The rgb is area-averaged (the skin test on one pixel
+    in four would be noisier); its half-pixel offset is far below the snapping done later at
+    full resolution.
+    """
+    import cv2
+
+    h, w = fr.shape
+    f = max(1, int(w // width)) if width > 0 else 1
+    if f == 1:
+        return fr, 1
+    hs, ws = h // f, w // f
+    intr = fr.camera.intrinsics
+    K = np.diag([1.0 / f, 1.0 / f, 1.0]) @ intr.K
+    cam = fr.camera.with_intrinsics(Intrinsics(K=K, width=ws, height=hs, dist=intr.dist))
+    depth = np.ascontiguousarray(np.asarray(fr.depth, np.float32)[: hs * f : f, : ws * f : f])
+    rgb = cv2.resize(np.ascontiguousarray(fr.rgb[: hs * f, : ws * f]), (ws, hs), interpolation=cv2.INTER_AREA)
+    return ViewFrame(fr.view, cam, rgb, depth), f
+
+
+def _working_grid(fw: ViewFrame, f: int, cloud: ViewCloud | None) -> np.ndarray | None:
+    """(hs, ws, 3) world points of the working grid scattered from a view's cloud, or None when
+    the cloud does not cover it (another stride, camera frame): then it is back-projected."""
+    if cloud is None or cloud.frame != "world" or not len(cloud):
+        return None
+    hs, ws = fw.shape
+    px = cloud.pixels
+    on = (px[:, 0] % f == 0) & (px[:, 1] % f == 0)
+    u, v = px[on, 0] // f, px[on, 1] // f
+    inb = (u < ws) & (v < hs)
+    if inb.sum() <= 0.5 * np.isfinite(fw.depth).sum():
+        return None
+    pw = np.full((hs, ws, 3), np.nan, np.float32)
+    pw[v[inb], u[inb]] = cloud.points[on][inb]
+    return pw
+
+
+def _to_full(m: np.ndarray, f: int, shape: tuple[int, int], *, smooth: bool = True) -> np.ndarray:
+    """A working-grid mask at full resolution (working pixel ``i`` is full pixel ``f i``)."""
+    import cv2
+
+    if f == 1:
+        return m
+    h, w = shape
+    M = np.float32([[f, 0, 0], [0, f, 0]])
+    flags = cv2.INTER_LINEAR if smooth else cv2.INTER_NEAREST
+    up = cv2.warpAffine(m.astype(np.float32 if smooth else np.uint8), M, (w, h), flags=flags,
+                        borderMode=cv2.BORDER_REPLICATE)
+    return up >= 0.5 if smooth else up.astype(bool)
+
+
 def _outline(m: np.ndarray, fr: ViewFrame, depth: np.ndarray, pw: np.ndarray,
-             cfg: DepthSegmenterConfig) -> tuple[np.ndarray, str, np.ndarray | None]:
+             cfg: DepthSegmenterConfig, *, snap: bool = True) -> tuple:
     """The object's outline from its depth region: the region's convex hull, less the hand.
 
     Container outlines are nearly convex in the image (boxes, cups, glasses), and what the
@@ -743,17 +896,31 @@ def _outline(m: np.ndarray, fr: ViewFrame, depth: np.ndarray, pw: np.ndarray,
     outline, whereas skin-coloured print lies within it), and, on an opaque container, the
     pixels whose depth lies well behind the object's (the background seen through a handle).
     A region is taken for glass when most of its hull has no depth or depth behind it.
+
+    Returns ``(mask, note, depth_mask)`` (:func:`_snap_to_rgb`); with ``snap=False`` (the
+    caller snaps at another resolution) ``(mask, hand, glass)`` before step 5, with
+    ``hand=None`` when the region is too small or without depth to shape (not to be snapped).
     """
     import cv2
 
     if not cfg.convex_outline or m.sum() < 20:
-        return m, "", None
+        return (m, "", None) if snap else (m, None, False)
     pts = cv2.findNonZero(m.astype(np.uint8))
     hull = np.zeros(m.shape, np.uint8)
     cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
     hull = hull.astype(bool)
     skin = skin_mask(fr.rgb) if cfg.use_skin else np.zeros(m.shape, bool)
-    n, cc, st, _ = cv2.connectedComponentsWithStats(skin.astype(np.uint8), connectivity=8)
+    blobs = skin
+    if cfg.hand_reach > 0 and cfg.finger_gap > 0 and skin.any():
+        # The skin test finds a hand in pieces (shaded fingers, the gaps between them): join
+        # pieces closer than ``finger_gap`` at the object's depth, so that a fingertip on the
+        # outline counts with the palm it belongs to, beyond the outline.
+        zm = np.nanmedian(depth[m]) if np.isfinite(depth[m]).any() else np.nan
+        g = int(round(cfg.finger_gap * fr.camera.K[0, 0] / zm)) if np.isfinite(zm) and zm > 0 else 0
+        g = min(max(g, 1), 15)
+        blobs = cv2.morphologyEx(skin.astype(np.uint8), cv2.MORPH_CLOSE,
+                                 cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1))).astype(bool)
+    n, cc, st, _ = cv2.connectedComponentsWithStats(blobs.astype(np.uint8), connectivity=8)
     hand = np.zeros(m.shape, bool)
     if n > 1:
         # Print lies within the outline; the fingers reach its edge (and the palm beyond).
@@ -762,11 +929,35 @@ def _outline(m: np.ndarray, fr: ViewFrame, depth: np.ndarray, pw: np.ndarray,
         inside = np.bincount(cc[core], minlength=n)
         frac = inside / np.maximum(st[:, cv2.CC_STAT_AREA], 1)
         is_hand = frac < cfg.print_inside
+        if cfg.hand_reach > 0:
+            r = max(1, int(round(cfg.hand_reach * m.shape[1] / 640)))
+            near = cv2.dilate(hull.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+            out_far = np.bincount(cc[~near], minlength=n)
+            reaches = out_far >= np.maximum(3, 0.05 * st[:, cv2.CC_STAT_AREA])
+            # A blob that does not reach out is still the hand when it differs little in colour
+            # from what surrounds it inside the outline: the skin test finds fingers in pieces,
+            # and the rest of each finger (shaded skin) is around the piece. Print differs from
+            # the container around it.
+            if cfg.hand_contrast > 0:
+                labc = cv2.cvtColor(np.ascontiguousarray(fr.rgb), cv2.COLOR_RGB2LAB).astype(np.float64)
+                grown = cv2.dilate(cc.astype(np.float32), np.ones((5, 5), np.uint8)).astype(np.int64)
+                ring = (cc == 0) & (grown > 0) & hull
+                flat = cc.ravel()
+                area = np.maximum(st[:, cv2.CC_STAT_AREA], 1)
+                nr = np.maximum(np.bincount(grown[ring], minlength=n), 1)
+                d2 = np.zeros(n)
+                for ch in (1, 2):
+                    mb = np.bincount(flat, weights=labc[..., ch].ravel(), minlength=n) / area
+                    mr = np.bincount(grown[ring], weights=labc[..., ch][ring], minlength=n) / nr
+                    d2 += (mb - mr) ** 2
+                alike = (np.sqrt(d2) < cfg.hand_contrast) & (np.bincount(grown[ring], minlength=n) >= 3)
+                reaches |= alike
+            is_hand &= reaches
         is_hand[0] = False
-        hand = is_hand[cc]
+        hand = is_hand[cc] & skin
     zin = depth[m & np.isfinite(depth)]
     if len(zin) < 10:
-        return m, "", None
+        return (m, "", None) if snap else (m, None, False)
     zref = np.percentile(zin, 90)
     with np.errstate(invalid="ignore"):
         behind = np.isfinite(depth) & (depth > zref + cfg.behind)
@@ -779,6 +970,14 @@ def _outline(m: np.ndarray, fr: ViewFrame, depth: np.ndarray, pw: np.ndarray,
     # doubles the region means the region is two pieces far apart.
     if out.sum() > cfg.max_hull_growth * m.sum():
         out = m & ~hand
+    if not snap:
+        return out, hand, glass
+    return _snap_to_rgb(out, fr, hand, glass, cfg)
+
+
+def _snap_to_rgb(out: np.ndarray, fr: ViewFrame, hand: np.ndarray, glass: bool,
+                 cfg: DepthSegmenterConfig) -> tuple[np.ndarray, str, np.ndarray | None]:
+    """Step 5: shift the outline onto the rgb edges when that clearly helps, then GrabCut."""
     shift = (0, 0)
     on_depth = out
     if cfg.align_max > 0 and not glass:
@@ -799,6 +998,7 @@ def segment_depth(
     config: DepthSegmenterConfig = DepthSegmenterConfig(),
     clouds: Mapping[str, ViewCloud] | None = None,
     world_points: Mapping[str, np.ndarray] | None = None,
+    transparent: TransparentConfig | None = TransparentConfig(),
 ) -> dict[str, MaskResult]:
     """The held container from registered depth, the table plane and skin colour.
 
@@ -811,15 +1011,34 @@ def segment_depth(
     config : DepthSegmenterConfig
     clouds : mapping view -> ViewCloud or None
         The views' clouds the caller already has (world frame): used for the wall planes, and,
-        when made at stride 1, scattered into the dense world points instead of
+        when made at stride 1 or 2, scattered into the dense world points instead of
         back-projecting the depth again.
     world_points : mapping view -> (h, w, 3) float or None
         Dense world points per view (:func:`world_grid`), NaN without depth; take precedence.
+    transparent : recon.transparent.TransparentConfig or None
+        The see-through stage run on these results (:func:`recon.transparent.apply_transparent`:
+        a patch of non-shadow depth holes all posed views agree on replaces the masks of a glass);
+        None skips it.
 
     Returns
     -------
     dict view -> MaskResult
     """
+    out = _segment_opaque(frames, plane, config=config, clouds=clouds, world_points=world_points)
+    if transparent is None or not transparent.enabled:
+        return out
+    return apply_transparent(frames, plane, out, config=transparent)
+
+
+def _segment_opaque(
+    frames: Mapping[str, ViewFrame],
+    plane: Plane,
+    *,
+    config: DepthSegmenterConfig,
+    clouds: Mapping[str, ViewCloud] | None,
+    world_points: Mapping[str, np.ndarray] | None,
+) -> dict[str, MaskResult]:
+    """Steps 1-5 of the module's ``depth`` segmenter; the arguments are :func:`segment_depth`'s."""
     out: dict[str, MaskResult] = {}
     per_view: dict[str, tuple] = {}
     for name, fr in frames.items():
@@ -840,13 +1059,30 @@ def segment_depth(
     n_walls = config.wall_planes if len(posed) > 1 else max(config.wall_planes, config.single_view_wall_planes)
     walls = (_background_planes(posed, dataclasses.replace(config, wall_planes=n_walls), clouds)
              if posed and n_walls > 0 else [])
+    # Steps 1-4 on the working grid (``work_width``), step 5 on the full-resolution rgb.
+    work: dict[str, tuple[ViewFrame, int]] = {}
     for name in posed:
+        fw, f = _working_frame(frames[name], config.work_width)
+        work[name] = (fw, f)
         grid = None
         if world_points is not None and world_points.get(name) is not None:
-            grid = np.asarray(world_points[name], np.float32)
+            hs, ws = fw.shape
+            grid = np.asarray(world_points[name], np.float32)[: hs * f : f, : ws * f : f]
         elif clouds is not None and clouds.get(name) is not None:
-            grid = world_grid(frames[name], clouds[name])
-        per_view[name] = _regions(frames[name], plane, config, walls, grid)
+            grid = world_grid(fw, clouds[name]) if f == 1 else _working_grid(fw, f, clouds[name])
+        per_view[name] = _regions(fw, plane, config, walls, grid)
+
+    def outline(name: str, m: np.ndarray, depth: np.ndarray, pw: np.ndarray) -> tuple:
+        fw, f = work[name]
+        if f == 1:
+            return _outline(m, frames[name], depth, pw, config)
+        m, hand, glass = _outline(m, fw, depth, pw, config, snap=False)
+        full = frames[name].shape
+        if hand is None:
+            return _to_full(m, f, full), "", None
+        return _snap_to_rgb(_to_full(m, f, full), frames[name], _to_full(hand, f, full, smooth=False),
+                            glass, config)
+
     cands = [r for regs, *_ in per_view.values() for r in regs]
     if not cands:
         for name in per_view:
@@ -886,7 +1122,7 @@ def segment_depth(
         if name in primary:
             m = _finish_mask(lab, _touching(regs, primary[name][0], lab, pw, center, config),
                              edges, depth, pw, grow_ok)
-            m, why, dm = _outline(m, frames[name], depth, pw, config)
+            m, why, dm = outline(name, m, depth, pw)
             out[name] = MaskResult(name, "rgb", m, "ok", reason=why, score=float(best_key[0]), depth_mask=dm)
             continue
         # No region of this view joined the agreed object (it merged with the torso or a
@@ -898,7 +1134,7 @@ def segment_depth(
             out[name] = _failed(name, "no region near the object the other views agree on "
                                       f"(at {np.round(center, 3).tolist()} m)")
             continue
-        m, why, dm = _outline(m, frames[name], depth, pw, config)
+        m, why, dm = outline(name, m, depth, pw)
         out[name] = MaskResult(name, "rgb", m, "ok", reason="from the other views' points" + (f"; {why}" if why else ""),
                                score=float(best_key[0]), depth_mask=dm)
     ok = {n: r.mask for n, r in out.items() if r.status == "ok"}
@@ -1205,6 +1441,10 @@ def container_points(
     min_confidence: float = 0.0,
     carve_tolerance: float = 0.015,
     carve_dilate: int = 2,
+    align: bool = True,
+    align_sigma: tuple[float, float] = (0.003, 0.005),
+    align_min_density: float = 0.5,
+    smooth: float = 0.0,
 ) -> ContainerPoints:
     """The points of each view's cloud whose pixel lies inside that view's container mask.
 
@@ -1236,6 +1476,24 @@ def container_points(
         hiding it (depth noise and calibration error).
     carve_dilate : int
         Masks are dilated by this many pixels for the check (calibration error).
+    align : bool
+        Translate each view's points so that the views agree where they see the same surface
+        (:func:`recon.pointfusion.align_views`): takes off the part of each view's calibration
+        error, depth scale error and smooth depth error that is common to its container
+        points; the mean of the views' errors stays. On the synthetic dev sets it brings the
+        opaque containers' points 0.3-1.7 mm nearer the true surface; the point estimators'
+        capacity scores move by -0.03 to +0.05 (README, "Container points").
+    align_sigma : (float, float)
+        Each view's expected error (m) at range z: ``hypot(a, b z^2)`` (calibration, depth).
+    align_min_density : float
+        Only views whose points cover at least this share of their eroded mask's pixels take
+        part (a transparent container's depth is lost in patches: with the `_gt` masks of sets
+        502 / 511 its views cover 0.32-0.34 in the median, 0.55 at the 95th percentile; an
+        opaque one's 0.71-0.74).
+    smooth : float
+        Radius (m) of a local plane projection of the fused points
+        (:func:`recon.pointfusion.project_to_surface`; 0: none): averages the views' noise
+        along the surface normal only, so the outline does not shrink.
     """
     import cv2
 
@@ -1258,6 +1516,7 @@ def container_points(
             carve[n] = (fr.camera, cv2.dilate(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool),
                         np.asarray(fr.depth, np.float32))
     pts, nrm, vid, conf = [], [], [], []
+    density = np.zeros(len(names))
     for i, n in enumerate(names):
         if n not in mk:
             continue
@@ -1299,14 +1558,37 @@ def container_points(
         nrm.append(c.normals[keep] if c.normals is not None else np.zeros((keep.sum(), 3)))
         vid.append(np.full(int(keep.sum()), i))
         conf.append(c.confidence[keep])
+        if align:
+            # The cloud's pixel step, to count the mask's pixels on the same grid.
+            st = int(np.gcd.reduce(np.r_[px[:500, 0], px[:500, 1]])) if len(px) else 1
+            density[i] = keep.sum() / max(1, int(m[:: max(st, 1), :: max(st, 1)].sum()))
     if not pts:
         return ContainerPoints(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int), np.zeros(0), tuple(names))
     P, N, V, Cf = (np.concatenate(a) for a in (pts, nrm, vid, conf))
-    from .pointfusion import remove_outliers, voxel_downsample
+    from .pointfusion import align_views, project_to_surface, remove_outliers, voxel_downsample
 
+    if align and len(P):
+        # Each view's expected error at the points: the calibration's (a few mm) and the
+        # depth's, which grows with the range (scale error with z, the smooth disparity error
+        # with z^2), so where the views disagree the truth is taken nearer the nearer views.
+        rng = np.ones(len(names))
+        for i, n in enumerate(names):
+            sel = V == i
+            if sel.any():
+                rng[i] = float(np.median(np.linalg.norm(P[sel] - clouds[n].origin, axis=1)))
+        sigma = np.hypot(align_sigma[0], align_sigma[1] * rng ** 2)
+        # A view whose depth covers little of its mask sees glass: rims and the background
+        # through it, which would be matched to the other views' rims. It stays where it is.
+        dense = density[V] >= align_min_density
+        if dense.any():
+            sub = align_views(P[dense], V[dense], view_sigma=sigma)
+            P = P.copy()
+            P[dense] = sub.apply(P[dense], V[dense])
     if voxel > 0 and len(P):
         P, N, V, Cf = voxel_downsample(P, voxel, normals=N, view=V, confidence=Cf)
     if outliers and len(P) > 30:
         keep = remove_outliers(P, method="statistical")
         P, N, V, Cf = P[keep], N[keep], V[keep], Cf[keep]
+    if smooth > 0 and len(P):
+        P = project_to_surface(P, radius=smooth, weights=Cf)
     return ContainerPoints(P, N, V.astype(int), Cf, tuple(names))

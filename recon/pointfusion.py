@@ -25,6 +25,9 @@ __all__ = [
     "fuse_clouds",
     "tsdf_mesh",
     "to_o3d",
+    "ViewAlignment",
+    "align_views",
+    "project_to_surface",
 ]
 
 
@@ -364,3 +367,293 @@ def tsdf_mesh(
         raise ValueError("no view with depth and a pose to integrate")
     mesh = vbg.extract_triangle_mesh(weight_threshold=weight_threshold)
     return mesh.to_legacy()
+
+
+@dataclass(frozen=True)
+class ViewAlignment:
+    """Per-view translations that make the views' points of one surface agree.
+
+    Attributes
+    ----------
+    offsets : (k, 3) float
+        Translation (m) added to each view's points; zero for a view that shares too little
+        surface with the others.
+    pairs : (k, k) int
+        Correspondences used between each pair of views in the last iteration.
+    rms_before, rms_after : float
+        Robust RMS point-to-plane residual between the views (m), before and after.
+    iterations : int
+    """
+
+    offsets: np.ndarray
+    pairs: np.ndarray
+    rms_before: float
+    rms_after: float
+    iterations: int
+
+    def apply(self, points: np.ndarray, view: np.ndarray) -> np.ndarray:
+        """(n, 3) float: ``points`` moved by their view's offset."""
+        return np.asarray(points, dtype=np.float64) + self.offsets[np.asarray(view, dtype=np.int64)]
+
+
+def _local_normals(points: np.ndarray, tree, radius: float, min_neighbors: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """PCA normals of each point's neighbourhood within ``radius`` (unoriented), and their validity."""
+    nb = tree.query_ball_point(points, radius, workers=1)
+    cnt = np.fromiter((len(x) for x in nb), dtype=np.int64, count=len(nb))
+    ok = cnt >= min_neighbors
+    nrm = np.zeros_like(points)
+    if not ok.any():
+        return nrm, ok
+    idx = np.concatenate([np.asarray(x, dtype=np.int64) for x, g in zip(nb, ok) if g])
+    owner = np.repeat(np.flatnonzero(ok), cnt[ok])
+    data = tree.data[idx]
+    c = np.zeros_like(points)
+    for j in range(3):
+        c[:, j] = np.bincount(owner, weights=data[:, j], minlength=len(points))
+    c[ok] /= cnt[ok, None]
+    d = data - c[owner]
+    cov = np.zeros((len(points), 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            v = np.bincount(owner, weights=d[:, a] * d[:, b], minlength=len(points))
+            cov[:, a, b] = v
+            cov[:, b, a] = v
+    w, vec = np.linalg.eigh(cov[ok])
+    nrm[ok] = vec[:, :, 0]
+    return nrm, ok
+
+
+def align_views(
+    points: np.ndarray,
+    view: np.ndarray,
+    *,
+    max_distance: float = 0.008,
+    scale: float = 0.003,
+    iterations: int = 8,
+    min_pairs: int = 40,
+    max_shift: float = 0.02,
+    normal_radius: float = 0.008,
+    damping: float = 1e-6,
+    max_points: int = 1500,
+    view_sigma: np.ndarray | None = None,
+    effective_pairs: float = 30.0,
+    min_information: float = 0.05,
+) -> ViewAlignment:
+    """Translate each view's points so that the views agree on the surface they share.
+
+    Each view's container points carry a view-wide error: the calibration of its extrinsics
+    (a few mm at the container for a ~0.2 degree rotation error at 1.5 m), the depth scale of
+    its camera (1 % is 12 mm at 1.2 m) and the part of the sensor's smooth depth error that is
+    constant over the container. Where two views see the same surface, point-to-plane
+    residuals between them measure the difference of their translations; a joint least squares
+    over every pair (Cauchy weights, ``scale``) gives one translation per view, each with a
+    zero-mean prior of its expected size (``view_sigma``): the views cannot tell where the
+    truth lies, only how they disagree, so a (weighted) average of their errors stays.
+    Directions the shared surface does not fix (along a cylinder's axis) stay put; rotations
+    are not estimated (a container is too small for them to be observable above the noise).
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        World points of one object from several views.
+    view : (n,) int
+        The view of each point.
+    max_distance : float
+        Correspondences farther apart (m) are not used.
+    scale : float
+        Scale of the robust (Cauchy) weight of a residual, m.
+    iterations : int
+    min_pairs : int
+        A pair of views with fewer correspondences does not constrain their translations.
+    max_shift : float
+        Translations are clipped to this length (m): a larger disagreement is not a
+        calibration error but a different surface (a mask taking something else).
+    normal_radius : float
+        Radius (m) of the PCA normals of the target points.
+    damping : float
+        Extra Tikhonov weight, relative to the mean diagonal of the normal equations.
+    max_points : int
+        Each view is sub-sampled (fixed seed) to at most this many points.
+    view_sigma : (k,) float or None
+        Expected size (m, per axis) of each view's error at the points (default 5 mm each):
+        the prior of its translation.
+    effective_pairs : float
+        The correspondences of one pair of views count as at most this many independent
+        residuals of standard deviation ``scale`` (their depth errors are correlated).
+    min_information : float
+        Directions of the translations whose information (eigenvalue of the normal
+        equations) is below this fraction of the best-fixed direction's are not moved.
+
+    Returns
+    -------
+    ViewAlignment
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    v = np.asarray(view, dtype=np.int64).reshape(-1)
+    k = int(v.max()) + 1 if len(v) else 0
+    t = np.zeros((k, 3))
+    pairs = np.zeros((k, k), dtype=np.int64)
+    present = [i for i in range(k) if (v == i).sum() >= min_pairs]
+    if len(present) < 2:
+        return ViewAlignment(t, pairs, float("nan"), float("nan"), 0)
+    # A few thousand points per view fix three translations; more only cost k-NN time.
+    rng = np.random.default_rng(0)
+    sig = np.full(k, 0.005) if view_sigma is None else np.asarray(view_sigma, dtype=np.float64).reshape(-1)
+    if len(sig) < k:
+        raise ValueError(f"view_sigma has {len(sig)} values for {k} views")
+    sig = sig[:k]
+    own = {}
+    for i in present:
+        q = p[v == i]
+        own[i] = q if len(q) <= max_points else q[rng.choice(len(q), max_points, replace=False)]
+    trees = {i: cKDTree(own[i]) for i in present}
+    normals = {i: _local_normals(own[i], trees[i], normal_radius) for i in present}
+
+    def residuals(tt):
+        out = []
+        for i in present:
+            for j in present:
+                if i == j:
+                    continue
+                src = own[i] + tt[i] - tt[j]  # i's points in j's (unmoved) frame
+                d, nn = trees[j].query(src, distance_upper_bound=max_distance, workers=1)
+                ok = np.isfinite(d)
+                nj, okj = normals[j]
+                ok[ok] &= okj[nn[ok]]
+                if not ok.any():
+                    out.append((i, j, np.zeros((0, 3)), np.zeros(0)))
+                    continue
+                n = nj[nn[ok]]
+                r = np.einsum("ij,ij->i", n, src[ok] - own[j][nn[ok]])
+                out.append((i, j, n, r))
+        return out
+
+    def robust_rms(res):
+        r = np.concatenate([x[3] for x in res]) if res else np.zeros(0)
+        if not len(r):
+            return float("nan")
+        return float(np.sqrt(np.median(r * r)))
+
+    rms0 = None
+    it = 0
+    for it in range(1, iterations + 1):
+        res = residuals(t)
+        if rms0 is None:
+            rms0 = robust_rms(res)
+        A = np.zeros((3 * k, 3 * k))
+        b = np.zeros(3 * k)
+        pairs[:] = 0
+        for i, j, n, r in res:
+            pairs[i, j] = len(r)
+            if len(r) < min_pairs:
+                continue
+            w = 1.0 / (1.0 + (r / scale) ** 2)
+            # The residuals of neighbouring points share the smooth depth error: they count as
+            # ``effective_pairs`` independent ones at most.
+            w *= min(1.0, effective_pairs / len(r)) / scale ** 2
+            # r(t + dt) = r + n . (dt_i - dt_j)
+            H = (n * w[:, None]).T @ n
+            g = (n * (w * r)[:, None]).sum(axis=0)
+            si, sj = slice(3 * i, 3 * i + 3), slice(3 * j, 3 * j + 3)
+            A[si, si] += H
+            A[sj, sj] += H
+            A[si, sj] -= H
+            A[sj, si] -= H
+            b[si] -= g
+            b[sj] += g
+        if not A.any():
+            break
+        # Only the directions the shared surface fixes well are solved for: on two views of a
+        # cylinder the overlap's normals fix the shift across it, while along it only the
+        # curvature does, and there the nearest-neighbour pairs of truncated arcs slide.
+        lam, vec = np.linalg.eigh(A)
+        strong = lam >= min_information * lam.max()
+        proj = vec[:, strong] @ vec[:, strong].T
+        A = (vec[:, strong] * lam[strong]) @ vec[:, strong].T
+        b = proj @ b
+        # Each view's translation has a prior N(0, view_sigma^2): a view moves as far as the
+        # data between the views outweighs what its own error is expected to be, directions the
+        # shared surface does not fix stay, and where the views disagree the truth is taken
+        # nearer the views with the smaller expected error.
+        prior = np.repeat(1.0 / sig ** 2, 3)
+        A += np.diag(prior) + damping * np.trace(A) / (3 * k) * np.eye(3 * k)
+        b -= prior * t.reshape(-1)
+        dt = np.linalg.solve(A, b).reshape(k, 3)
+        t += dt
+        ln = np.linalg.norm(t, axis=1)
+        over = ln > max_shift
+        t[over] *= (max_shift / ln[over])[:, None]
+        if np.abs(dt).max() < 5e-5:
+            break
+    rms1 = robust_rms(residuals(t))
+    return ViewAlignment(t, pairs, float(rms0), rms1, it)
+
+
+def project_to_surface(
+    points: np.ndarray,
+    *,
+    radius: float = 0.005,
+    min_neighbors: int = 8,
+    weights: np.ndarray | None = None,
+    max_move: float | None = None,
+) -> np.ndarray:
+    """Move each point onto the plane fitted to its neighbours (one step of moving least squares).
+
+    The move is along the local normal only, so the outline of a surface stays where it is
+    (averaging positions, as a voxel grid does, pulls the points of a rim inwards and shrinks a
+    container); on a surface of curvature radius R the plane's offset from the surface is about
+    ``radius**2 / (4 R)`` (0.2 mm for 5 mm on a 3 cm cup). Where several views see the same
+    surface their points are averaged, which is what fusion can take off each view's noise.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    radius : float
+        Neighbourhood radius, m.
+    min_neighbors : int
+        Points with fewer neighbours stay where they are.
+    weights : (n,) float or None
+        Confidence of each point in the plane fits.
+    max_move : float or None
+        Points farther than this (m) from their plane stay (off the surface; default 3 x radius).
+
+    Returns
+    -------
+    (n, 3) float
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < min_neighbors:
+        return p.copy()
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    tree = cKDTree(p)
+    nb = tree.query_ball_point(p, radius, workers=1)
+    cnt = np.fromiter((len(x) for x in nb), dtype=np.int64, count=len(nb))
+    ok = cnt >= min_neighbors
+    out = p.copy()
+    if not ok.any():
+        return out
+    idx = np.concatenate([np.asarray(x, dtype=np.int64) for x, g in zip(nb, ok) if g])
+    owner = np.repeat(np.flatnonzero(ok), cnt[ok])
+    ww = w[idx]
+    wsum = np.bincount(owner, weights=ww, minlength=len(p))
+    wsum[wsum <= 0] = 1.0
+    c = np.column_stack([np.bincount(owner, weights=p[idx, j] * ww, minlength=len(p)) for j in range(3)]) / wsum[:, None]
+    d = p[idx] - c[owner]
+    cov = np.zeros((len(p), 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            val = np.bincount(owner, weights=ww * d[:, a] * d[:, b], minlength=len(p))
+            cov[:, a, b] = val
+            cov[:, b, a] = val
+    _, vec = np.linalg.eigh(cov[ok])
+    n = vec[:, :, 0]
+    off = np.einsum("ij,ij->i", p[ok] - c[ok], n)
+    lim = 3 * radius if max_move is None else max_move
+    move = np.abs(off) <= lim
+    sel = np.flatnonzero(ok)[move]
+    out[sel] = p[sel] - off[move, None] * n[move]
+    return out

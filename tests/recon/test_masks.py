@@ -199,3 +199,78 @@ def test_container_points_carve_what_other_views_see_outside_their_masks():
     assert np.mean(r_cup(loose.points) > 0.01) > 0.03  # the hand is in (4 % of the points)
     assert np.mean(r_cup(carved.points) > 0.01) < 0.01  # and carved out
     assert len(carved) > 0.7 * (r_cup(loose.points) < 0.01).sum()  # the cup stays
+
+
+def _upsampled(fr: ViewFrame, f: int = 2) -> ViewFrame:
+    """A view at ``f`` times the resolution whose every ``f``-th pixel is the original one."""
+    intr = fr.camera.intrinsics
+    K = np.diag([float(f), float(f), 1.0]) @ intr.K
+    cam = fr.camera.with_intrinsics(Intrinsics(K, intr.width * f, intr.height * f, intr.dist))
+    up = lambda a: np.repeat(np.repeat(a, f, axis=0), f, axis=1)
+    return ViewFrame(fr.view, cam, up(fr.rgb), up(fr.depth))
+
+
+def test_working_grid_is_every_other_pixel_of_the_full_one():
+    """Steps 1-4 run on every f-th pixel with the camera scaled to match: a working pixel
+    back-projects onto the full-resolution pixel it was taken from, and a working mask comes
+    back onto those pixels."""
+    from recon.masks import _to_full, _working_frame, world_grid
+
+    cam = _cam((0.8, 0.6, 0.5), w=160, h=90)
+    rng = np.random.default_rng(0)
+    depth = (1.0 + 0.2 * rng.random((90, 160))).astype(np.float32)
+    depth[10:20, 30:50] = np.nan
+    fr = ViewFrame("c1", cam, rng.integers(0, 255, (90, 160, 3), dtype=np.uint8), depth)
+    fw, f = _working_frame(fr, 80)
+    assert f == 2 and fw.shape == (45, 80) and fw.camera.intrinsics.width == 80
+    assert np.array_equal(np.isnan(fw.depth), np.isnan(depth[::2, ::2]))  # never averaged
+    full, work = world_grid(fr), world_grid(fw)
+    ok = np.isfinite(work[..., 0])
+    assert np.allclose(work[ok], full[::2, ::2][ok], atol=1e-5)
+    assert _working_frame(fr, 160)[1] == 1 and _working_frame(fr, 0)[1] == 1
+    m = np.zeros((45, 80), bool)
+    m[10:20, 20:40] = True
+    up = _to_full(m, 2, (90, 160))
+    assert up.shape == (90, 160) and up[::2, ::2][m].all() and not up[::2, ::2][~m].any()
+    assert abs(int(up.sum()) - 4 * int(m.sum())) <= 4 * (10 + 20) + 1
+
+
+def test_small_skin_blobs_inside_a_surface_do_not_cut_it():
+    """With ``print_area`` on: print dots (< 4 cm^2, smooth depth all around) leave the surface
+    whole; a hand-sized blob, and a small one on a depth edge, still cut."""
+    from recon.clouds import depth_edges
+    from recon.masks import _hand_sized
+
+    depth = np.full((120, 160), 1.5, np.float32)
+    depth[:, 120:] = 2.5  # a wall behind, beyond a depth jump at column 120
+    skin = np.zeros(depth.shape, bool)
+    skin[30:34, 30:34] = True  # 16 px at 1.5 m, fx 1000: 0.36 cm^2, inside
+    skin[60:100, 40:80] = True  # 1600 px: 36 cm^2, a hand
+    skin[30:34, 117:121] = True  # small, but on the edge
+    smooth = np.isfinite(depth) & ~depth_edges(depth, jump=0.008, floor=0.008)
+    cut = _hand_sized(skin, depth, 1000.0, 4e-4, smooth)
+    assert not cut[30:34, 30:34].any()
+    assert cut[60:100, 40:80].all() and cut[30:34, 117:121].all()
+    assert np.array_equal(_hand_sized(skin, depth, 1000.0, 0.0, smooth), skin)  # off by default
+
+
+def test_depth_segmenter_at_twice_the_resolution(synth_set):
+    """The same recording at 1280x720 (every pixel doubled): the regions are found on the
+    working grid (the original 640x360 pixels) and the mask is snapped at full resolution, so
+    it matches the doubled ground truth as well as the 640x360 mask matches the original."""
+    import cv2
+
+    rec, frames = _frames(synth_set, 1)
+    posed = {n: f for n, f in frames.items() if f.camera is not None}
+    big = {n: _upsampled(f) for n, f in posed.items()}
+    clouds = {n: view_cloud(f, config=CloudConfig(stride=2)) for n, f in big.items()}
+    pl = fit_table_plane(np.concatenate([c.points for c in clouds.values()]),
+                         np.concatenate([c.normals for c in clouds.values()]))
+    small = segment_container(posed, method="depth", plane=pl)
+    res = segment_container(big, method="depth", plane=pl, clouds=clouds)
+    for n, m in res.items():
+        gt = cv2.imread(str(synth_set / "_gt" / rec.id / "masks" / f"{n}_rgb_visible_0001.png"), 0) > 0
+        assert m.status == "ok" and m.mask.shape == (2 * gt.shape[0], 2 * gt.shape[1]), (n, m.reason)
+        gt2 = np.repeat(np.repeat(gt, 2, axis=0), 2, axis=1)
+        iou_small = mask_iou(small[n].mask, gt)
+        assert mask_iou(m.mask, gt2) >= min(0.85, iou_small - 0.05), (n, mask_iou(m.mask, gt2), iou_small)
