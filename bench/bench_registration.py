@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -58,7 +59,8 @@ def inputs(rec, k, cache: Path | None):
     f4 = frames["c4"]
     src = view_cloud(f4, config=ccfg)
     K = f4.intrinsics.K
-    d = dict(tp=scene.points, tc=scene.colors, tn=scene.normals, sp=src.points, sc=src.colors,
+    d = dict(tp=scene.points, tc=scene.colors, tn=scene.normals, tv=scene.view, org=scene.origins,
+             sp=src.points, sc=src.colors,
              sn=src.normals, depth=f4.depth, K=K, wh=np.array([f4.intrinsics.width, f4.intrinsics.height]),
              plane=np.r_[plane.normal, plane.offset],
              rgb4=f4.rgb)
@@ -111,6 +113,7 @@ def main() -> int:
             intr = Intrinsics(K=d["K"], width=w, height=h)
             pl = Plane(normal=d["plane"][:3], offset=float(d["plane"][3]), inlier_rms=0.0)
             t0 = time.perf_counter()
+            c0 = time.process_time()
             if a.method == "features":
                 r = register_cloud(d["sp"], d["tp"], source_colors=d["sc"], target_colors=d["tc"],
                                    source_depth=d["depth"], source_intrinsics=intr,
@@ -118,26 +121,30 @@ def main() -> int:
             else:
                 r = register_cloud(d["sp"], d["tp"], source_colors=d["sc"], target_colors=d["tc"],
                                    source_depth=d["depth"], source_intrinsics=intr, target_normals=d["tn"],
-                                   source_normals=d["sn"], plane=pl, config=RegistrationConfig(**kw))
+                                   source_normals=d["sn"], plane=pl, config=RegistrationConfig(**kw),
+                                   target_view=d.get("tv"), target_origins=d.get("org"))
             dt = time.perf_counter() - t0
+            dc = time.process_time() - c0
             e = pose_error(r.pose, truth) if r.pose is not None else (float("inf"), float("inf"))
             rows.append(dict(id=rec.id, rot=e[0], trans=e[1], fit=r.fitness, rmse=r.inlier_rmse,
-                             trusted=r.trusted, s=dt, signals=r.signals, reason=r.reason))
-        ok = np.array([x["rot"] <= 2.0 and x["trans"] <= 0.01 for x in rows])
+                             trusted=r.trusted, s=dt, cpu=dc, signals=r.signals, reason=r.reason))
         tr = np.array([x["trusted"] for x in rows])
-        prec = (ok & tr).sum() / max(tr.sum(), 1)
-        rec_ = (ok & tr).sum() / max(ok.sum(), 1)
-        print(f"\n{root} ({len(rows)} recordings, frame {a.frame}, method {a.method})")
-        print(f"  within 2 deg / 1 cm: {ok.sum()} of {len(rows)}; median error "
-              f"{np.median([x['rot'] for x in rows]):.2f} deg, {np.median([x['trans'] for x in rows]) * 100:.2f} cm; "
-              f"median {np.median([x['s'] for x in rows]):.2f} s per registration (max {max(x['s'] for x in rows):.2f})")
-        print(f"  trusted {tr.sum()}: precision {prec:.2f} ({(ok & tr).sum()}/{tr.sum()}), "
-              f"recall {rec_:.2f} ({(ok & tr).sum()}/{ok.sum()})")
+        print(f"\n{root} ({len(rows)} recordings, frame {a.frame}, method {a.method}; "
+              f"load average {os.getloadavg()[0]:.1f})")
+        print(f"  median error {np.median([x['rot'] for x in rows]):.2f} deg, "
+              f"{np.median([x['trans'] for x in rows]) * 100:.2f} cm; median {np.median([x['s'] for x in rows]):.2f} s "
+              f"wall (max {max(x['s'] for x in rows):.2f}), {np.median([x['cpu'] for x in rows]):.2f} s CPU per registration")
+        for deg, cm in ((2.0, 1.0), (5.0, 2.0)):
+            ok = np.array([x["rot"] <= deg and x["trans"] <= cm / 100 for x in rows])
+            prec = (ok & tr).sum() / max(tr.sum(), 1)
+            rec_ = (ok & tr).sum() / max(ok.sum(), 1)
+            print(f"  within {deg:g} deg / {cm:g} cm: {ok.sum()} of {len(rows)}; trusted {tr.sum()}: precision "
+                  f"{prec:.2f} ({(ok & tr).sum()}/{tr.sum()}), recall {rec_:.2f} ({(ok & tr).sum()}/{ok.sum()})")
         if not a.quiet:
             for x in rows:
                 sig = " ".join(f"{k}={v:.3g}" for k, v in (x["signals"] or {}).items())
                 print(f"    {x['id']}: err {x['rot']:6.2f} deg {x['trans'] * 100:6.2f} cm, fitness {x['fit']:.2f}, "
-                      f"rmse {x['rmse'] * 1000:.1f} mm, trusted {int(x['trusted'])}, {x['s']:.1f} s  {sig}")
+                      f"rmse {x['rmse'] * 1000:.1f} mm, trusted {int(x['trusted'])}, {x['s']:.1f} s ({x['cpu']:.1f} CPU)  {sig}")
         dump[str(root)] = [{k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in x.items()} for x in rows]
     if a.json is not None:
         a.json.write_text(json.dumps(dump, indent=1, default=float))

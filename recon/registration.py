@@ -5,22 +5,31 @@ to the fused world cloud of views 1-3.
 
 ``method="gravity"`` (the default) uses what is known about the scene rather than local
 features alone. The worn camera looks down at the table, and the fixed views give the table
-plane in the world: the table plane found in view 4's own cloud (the largest plane facing the
-camera from below, with the camera 0.15-0.9 m above it) fixes two angles (the tilt) and the
-camera's height. What is left, a turn about the vertical and a shift along the table, is
+plane in the world (that of the fixed view that sees the table nearest and steepest, when the
+caller says which view each point comes from: :func:`world_table_plane`): the table plane found
+in view 4's own cloud (the largest plane facing the camera from below, with the camera
+0.15-0.9 m above it, refit by least squares on its near inliers) fixes two angles (the tilt)
+and the camera's height. What is left, a turn about the vertical and a shift along the table, is
 searched exhaustively: for every yaw (4 degree steps) both clouds become top-down maps of the
 height band (5 cm bands) of each cell's top-most point, and all shifts are scored at once by FFT
 correlation: cells whose tops agree count for, cells both see with tops that disagree count
 against, the table top counts little (it is alike everywhere). The best peaks are re-ranked by
 free space (the fixed views' surfaces must not lie in front of what view 4 measured), then each
-is refined by point-to-plane ICP with a robust kernel on the points above the table only
-(container, hand, arm, person), every step projected back onto the poses that keep view 4's
-table on the world's, and by a shift-only search on the same points. Why not the table: each
-side sees a part of it the other does not (the fixed views nothing behind them, view 4 the far
-half), so ICP and fitness on the whole cloud slide view 4's table towards the fixed views'
-(measured on dev_a: ICP started at the true pose drifts 2-7 cm and 1-14 degrees while the
-fitness grows). The winner is the candidate with the best ``object fitness x (1 - free-space
-violation)^2``. Coloured ICP is not used here: it moved poses that were 2-3 cm off by 20-35 cm.
+is refined on the points above the table only (container, hand, arm, person), keeping view 4's
+table on the world's: a coarse-to-fine search over (yaw, shift) of the most view-4 points that
+land within a voxel of the fixed views' (of those facing a camera of the other side), the
+centre of the plateau of best counts. Why not the table: each side sees a part of it the other
+does not (the fixed views nothing behind them, view 4 the far half), so ICP and fitness on the
+whole cloud slide view 4's table towards the fixed views' (measured on dev_a: ICP started at the
+true pose drifts 2-7 cm and 1-14 degrees while the fitness grows). Why not ICP on the object
+points either (``refine="icp"``, the previous method): started at the true pose projected on
+the tables, which scored best of all candidates, it drifted 8-49 degrees on 5 of 6 dev_b
+recordings (the fixed views' object points are 1.5-2 m away, noisy, and partly other surfaces).
+The winner is the candidate with the best ``object fitness x (1 - free-space violation)^2``.
+Coloured ICP is not used here: it moved poses that were 2-3 cm off by 20-35 cm.
+
+Poses found in a recording's other frames can be offered as more candidates
+(``extra_poses``), and ``global_search=False`` refines only those (a frame-to-frame track).
 
 ``method="features"``: FPFH + RANSAC (several seeds) + FGR hypotheses, each refined by ICP on
 the whole cloud, then coloured ICP (the previous method, kept for comparison and as the
@@ -33,7 +42,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -54,6 +63,8 @@ __all__ = [
     "TRUST_MARGIN",
 ]
 
+_DEBUG: dict = {}
+
 TRUST_FITNESS = 0.3
 """Smallest fitness (share of view 4's points within 1.5 voxels of a fixed-view point) of a
 trusted pose from the ``features`` method. The ``gravity`` method is judged by
@@ -61,26 +72,30 @@ trusted pose from the ``features`` method. The ``gravity`` method is judged by
 far half of the table, the floor, the far wall) without a counterpart in the fixed views,
 0.11 at the true pose of dev_a's recording 0."""
 
-TRUST_OBJECT_FITNESS = 0.6
+TRUST_OBJECT_FITNESS = 0.7
 """Smallest share of view 4's points above the table (container, hand, arm) within 1.5 voxels
-of the fixed views' points above the table, for a ``gravity`` pose. On dev_a + dev_b (24
-recordings, with :data:`TRUST_FREE_SPACE`): trusted 7, all 7 within 5 deg / 2 cm (9 are);
-2 of the 7 within 2 deg / 1 cm (2 are). 0.5 let in a pose 19 deg off, 0.7 lost one right pose."""
+of the fixed views' points above the table, for a ``gravity`` pose. With the search refinement
+every candidate fits the objects better than after ICP (wrong poses reach 0.62-0.71): on the
+first 12 recordings of dev_a and of dev_b (with :data:`TRUST_FREE_SPACE` 0.06, in-sample):
+trusted 6, all within 5 deg / 2 cm (9 are), 3 within 2 deg / 1 cm (4 are). 0.6 let in poses
+10 and 26 degrees off."""
 
 TRUST_RMSE = 0.010
 """Largest inlier RMSE (m) of a trusted registration: above the ~3-6 mm of depth noise at the
 worn view's 0.5-1.2 m range plus the fixed views' noise (7-9.5 mm on every dev pose, right or
 wrong: a floor against nonsense, it does not tell right from wrong)."""
 
-TRUST_FREE_SPACE = 0.05
+TRUST_FREE_SPACE = 0.06
 """Largest share of the fixed views' points (seen from view 4) that a trusted pose may put more
 than 5 cm in front of view 4's measured depth. At the true poses of dev_a 0, 2, 6: 0.010,
-0.053, 0.032; poses turned by 20-180 degrees: 0.1-0.5. 0.03 halved the recall for nothing."""
+0.053, 0.032; poses turned by 20-180 degrees: 0.1-0.5; right poses found on dev_b 0.048-0.058
+(0.05 dropped two of them). A 32-degree pose of dev_a had 0.067."""
 
-TRUST_MARGIN = 0.1
+TRUST_MARGIN = 0.01
 """Smallest relative margin of the chosen pose's score over the best pose that differs from it
 by more than 5 degrees or 5 cm (``1 - second / best``): two different poses that score alike
-mean the scene does not decide. (No dev recording was decided by it.)"""
+mean the scene does not decide. The search refinement brings the wrong candidates' scores close
+to the right one's (right poses on dev_b had margins 0.015-0.094), so only a near tie fails."""
 
 
 @dataclass(frozen=True)
@@ -113,21 +128,30 @@ class RegistrationConfig:
     peaks_per_yaw : int
         Shift peaks kept per yaw before the free-space re-ranking.
     icp_scales : tuple of float
-        Correspondence distances of the ICP steps, in voxels.
+        Correspondence distances of the ICP steps, in voxels (``refine="icp"``, and the
+        ``features`` method).
     object_heights : (float, float)
         Heights above the table (m) of the points the gravity refinement uses.
     estimate_scale : bool
         Also fit view 4's depth scale (point-to-point ICP with scaling). Off: on dev_a it ran
         into its +-3 % bound and put the camera 2 cm too low.
     fine_search : bool
-        After ICP, a shift-only search (+-2 cm, 4 mm steps) of the most object points within
+        ``refine="icp"``: after ICP, a shift-only search (+-2 cm, 4 mm steps) of the most object points within
         5 mm of the fixed views'.
     fine_yaw_deg : float
         Yaw range of that search (0: shift only; +-3 degrees made the yaw worse on dev_a).
     candidates : int
         (yaw, shift) peaks refined by ICP.
     source_planes : int
-        Table candidates in view 4's cloud tried (largest first).
+        Table candidates in view 4's cloud tried (largest first). 1: on dev_a + dev_b (48
+        recordings) the largest plane was the table in 46, and no plane was in the other 2, while
+        the second plane won the search in 3 of 24 (and 3 of 8 of the fresh set fresh_a, which is
+        what made this change: see the README).
+    free_space_points : int
+        Fixed-view points sampled for the free-space re-ranking of the search's peaks.
+    table_refit_band, table_refit_range : float
+        View 4's table plane is refit by least squares on its points within this band (m) and
+        within this many camera heights of the camera (0: RANSAC's plane as it is).
     global_voxel, hypotheses, fpfh_radius, normal_radius, ransac_iterations, ransac_confidence
         The ``features`` method: grid of the global step (m), RANSAC runs (FGR adds one), feature
         and normal radii (in voxels), RANSAC budget.
@@ -138,6 +162,23 @@ class RegistrationConfig:
     max_range : float
         Source points farther than this (m) are dropped: the worn view's far depth is noisy.
     seed : int
+    refine : {"search", "icp"}
+        How the ``gravity`` candidates are refined: ``search``, a coarse-to-fine search over
+        (yaw, shift) of the most view-4 object points within a voxel of the fixed views'
+        (``search_refine_steps``: (yaw range, yaw step) in degrees, (shift range, shift step) in m,
+        per stage; the first two on a 1-voxel grid, the rest on a half-voxel one); ``icp``,
+        point-to-plane ICP on the object points then a shift-only search (the previous method).
+    search_refine_steps : tuple of (float, float, float, float)
+    mutual_visibility : bool
+        ``refine="search"`` counts only view 4's points facing a fixed camera against only the
+        fixed views' points facing view 4 (turned by each candidate), when the caller gives the
+        fixed cameras (``target_origins``).
+    polish_icp : tuple of float
+        After that search, point-to-plane ICP steps (correspondence distance in voxels, each
+        projected back onto the table constraint).
+    global_search : bool
+        ``gravity``: run the (yaw, shift) search; off, only the ``extra_poses`` given to
+        :func:`register_cloud` are refined and scored.
     """
 
     method: Literal["gravity", "features"] = "gravity"
@@ -156,7 +197,10 @@ class RegistrationConfig:
     fine_search: bool = True
     fine_yaw_deg: float = 0.0
     candidates: int = 8
-    source_planes: int = 2
+    source_planes: int = 1
+    table_refit_band: float = 0.006
+    free_space_points: int = 6000
+    table_refit_range: float = 1.6
     global_voxel: float = 0.025
     hypotheses: int = 2
     fpfh_radius: float = 5.0
@@ -166,6 +210,12 @@ class RegistrationConfig:
     icp: Literal["point_to_plane", "colored", "none"] = "colored"
     max_range: float = 2.0
     seed: int = 0
+    global_search: bool = True
+    refine: Literal["search", "icp"] = "search"
+    mutual_visibility: bool = True
+    search_refine_steps: tuple[tuple[float, float, float, float], ...] = (
+        (6.0, 1.5, 0.04, 0.01), (1.5, 0.5, 0.01, 0.005), (0.5, 0.25, 0.005, 0.0025))
+    polish_icp: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -301,9 +351,90 @@ def _source_tables(sp: np.ndarray, config: RegistrationConfig) -> list[tuple[np.
         h = -d
         if n @ up0 < np.cos(np.radians(70.0)) or not lo <= h <= hi:
             continue
+        n, h = _refit_source_table(sp, n, h, config)
         out.append((n, h, pl.n_inliers))
     out.sort(key=lambda x: -x[2])
     return out[: config.source_planes]
+
+
+def _refit_source_table(sp: np.ndarray, n: np.ndarray, h: float, config: RegistrationConfig) -> tuple[np.ndarray, float]:
+    """View 4's table plane refit by least squares on its near inliers (normal towards the camera, height).
+
+    RANSAC's 12 mm band lets a plane tilt by 1-2 degrees over the table (the hand's and the
+    container's feet, the depth noise far away); the tilt goes straight into the pose. Refit on
+    the points within ``config.table_refit_band`` of the plane and ``config.table_refit_range`` camera
+    heights of the camera, where the depth noise (~z^2) is smallest (first 12 of dev_a and of
+    dev_b, measured with a fixed 0.8 m range, ~1.6 camera heights: tilt error against the truth
+    median 0.22 -> 0.17 degrees, the worst 8.2 -> 1.7, 2.4 -> 0.4, 1.95 -> 0.23)."""
+    if config.table_refit_band <= 0:
+        return n, h
+    r = np.linalg.norm(sp, axis=1)
+    for _ in range(3):
+        inl = (np.abs(sp @ n + h) < config.table_refit_band) & (r < config.table_refit_range * h)
+        if inl.sum() < 100:
+            break
+        c = sp[inl].mean(axis=0)
+        _, V = np.linalg.eigh(np.cov((sp[inl] - c).T))
+        n2 = V[:, 0] * np.sign(V[:, 0] @ n)
+        n, h = n2, float(-(n2 @ c))
+    return n, h
+
+
+def world_table_plane(points: np.ndarray, view: np.ndarray, origins: np.ndarray, plane, *,
+                      normals: np.ndarray | None = None, max_angle_deg: float = 5.0,
+                      max_offset: float = 0.05):
+    """The table plane from the fixed view that sees the table best, and that view's index.
+
+    The plane of all fixed views together is pulled by the views that see the table at a
+    grazing angle from 1.5-2 m (a stereo camera's low-frequency disparity error grows with z^2
+    and tilts what it sees far and flat): on dev_a + dev_b (24 recordings, stride-2 clouds) the
+    joint plane was 0.06-2.8 degrees off the true table, the robot view's alone 0.07-0.67, the
+    other two 0.04-5.1. Each view's plane is fitted on its own points of the fused cloud; the
+    one whose inliers carry the most information, sum(cos^2 / z^4) over its inliers (cos: of the
+    angle between the line of sight and the normal; z: the range), wins. Planes more than
+    ``max_angle_deg`` / ``max_offset`` off the joint ``plane`` are not the table.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The fused cloud of the fixed views (world), m.
+    view : (n,) int
+        Index into ``origins`` of the view each point comes from.
+    origins : (k, 3) float
+        Camera centres, m.
+    plane : recon.clouds.Plane
+        The joint table plane.
+    normals : (n, 3) float or None
+
+    Returns
+    -------
+    (Plane, int or None)
+        ``plane`` itself and ``None`` when no view's own plane passes.
+    """
+    from .clouds import Plane, PlaneNotFoundError, fit_table_plane
+
+    n0, d0 = np.asarray(plane.normal, float), float(plane.offset)
+    best = None
+    for vi in np.unique(view):
+        sel = np.asarray(view) == vi
+        if sel.sum() < 500:
+            continue
+        try:
+            pl = fit_table_plane(points[sel], None if normals is None else normals[sel], min_inliers=300)
+        except PlaneNotFoundError:
+            continue
+        n, d = np.asarray(pl.normal, float), float(pl.offset)
+        if n @ n0 < 0:
+            n, d = -n, -d
+        if np.degrees(np.arccos(np.clip(n @ n0, -1, 1))) > max_angle_deg or abs(d - d0) > max_offset:
+            continue
+        inl = sel & (np.abs(points @ n - d) < 0.01)
+        ray = points[inl] - origins[vi]
+        z = np.linalg.norm(ray, axis=1)
+        info = float(np.sum((ray @ n / z) ** 2 / z ** 4))
+        if best is None or info > best[0]:
+            best = (info, Plane(normal=n, offset=d, inlier_rms=pl.inlier_rms, n_inliers=pl.n_inliers), int(vi))
+    return (plane, None) if best is None else (best[1], best[2])
 
 
 def _top_bands(ab: np.ndarray, h: np.ndarray, edges: np.ndarray, lo: np.ndarray, shape, g: float) -> np.ndarray:
@@ -350,7 +481,9 @@ def _gravity_hypotheses(sp: np.ndarray, tp: np.ndarray, n_w: np.ndarray, d_w: fl
     info: dict = {}
     tables = _source_tables(sp, config)
     info["source_tables"] = len(tables)
-    if not tables:
+    info["tables"] = tables
+    info["table_of"] = []
+    if not tables or not config.global_search:
         return [], info
     g = config.grid
     edges = np.asarray(config.height_bands, float)
@@ -421,7 +554,8 @@ def _gravity_hypotheses(sp: np.ndarray, tp: np.ndarray, n_w: np.ndarray, d_w: fl
         # slides view 4's table over the fixed views' table just as well, but puts the fixed
         # views' surfaces (the person, the walls) in front of what view 4 measured.
         depth, intr = free_space
-        tsub = tp[np.random.default_rng(config.seed).choice(len(tp), min(len(tp), 15000), replace=False)]
+        tsub = tp[np.random.default_rng(config.seed).choice(len(tp), min(len(tp), config.free_space_points),
+                                                             replace=False)]
         for pk in peaks:
             T = _pose_from_peak(pk, tables, n_w, d_w, E)
             viol = _free_space_violation(tsub, T, depth, intr)
@@ -480,25 +614,34 @@ def _feature_hypotheses(src_p, target_points, config: RegistrationConfig) -> lis
     return hyps
 
 
-def _fine_search(T: np.ndarray, so: np.ndarray, to: np.ndarray, n_w: np.ndarray, *, voxel: float = 0.01,
-                 yaw_deg: float = 3.0, yaw_step_deg: float = 0.5, shift: float = 0.02, shift_step: float = 0.004) -> np.ndarray:
-    """The pose near ``T`` (turned about the table normal through the camera, shifted along the
-    table) that puts the most source object points within one voxel of a target object point."""
-    from scipy import ndimage
-
+def _occupancy(to: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """A voxel grid of the points ``to`` grown by one voxel (6-neighbours), and its corner."""
     lo = to.min(axis=0) - 0.05
     shape = tuple(int(x) for x in np.ceil((to.max(axis=0) + 0.05 - lo) / voxel) + 1)
     occ = np.zeros(shape, bool)
     ijk = np.floor((to - lo) / voxel).astype(np.int64)
-    occ[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-    occ = ndimage.binary_dilation(occ, iterations=1)
+    # Growing the occupied voxels directly: a dense binary dilation of the whole box took ~1 s.
+    for d in ((0, 0, 0), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+        occ[ijk[:, 0] + d[0], ijk[:, 1] + d[1], ijk[:, 2] + d[2]] = True
+    return occ, lo
+
+
+def _fine_search(T: np.ndarray, so: np.ndarray, to: np.ndarray, n_w: np.ndarray, *, voxel: float = 0.01,
+                 yaw_deg: float = 3.0, yaw_step_deg: float = 0.5, shift: float = 0.02, shift_step: float = 0.004,
+                 occupancy: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The pose near ``T`` (turned about the table normal through the camera, shifted along the
+    table) that puts the most source object points within one voxel of a target object point.
+    ``occupancy``: :func:`_occupancy` of ``to`` at ``voxel``, when already computed."""
+    occ, lo = _occupancy(to, voxel) if occupancy is None else occupancy
+    shape = occ.shape
     E = _plane_basis(n_w)
     shifts = np.arange(-shift, shift + 1e-9, shift_step)
     d12 = np.array([(a, b) for a in shifts for b in shifts])
     dxyz = d12 @ E  # (m, 3)
-    best, best_T = -1, T
     c = T[:3, 3]
-    for dpsi in np.radians(np.arange(-yaw_deg, yaw_deg + 1e-9, yaw_step_deg)):
+    yaws = np.radians(np.arange(-yaw_deg, yaw_deg + 1e-9, yaw_step_deg))
+    scores = np.zeros((len(yaws), len(dxyz)))
+    for k_y, dpsi in enumerate(yaws):
         Rn = _axis_angle(n_w, dpsi) @ T[:3, :3]
         W = so @ Rn.T + c  # (n, 3)
         P = W[None, :, :] + dxyz[:, None, :]  # (m, n, 3)
@@ -506,13 +649,14 @@ def _fine_search(T: np.ndarray, so: np.ndarray, to: np.ndarray, n_w: np.ndarray,
         ok = np.all((ijk >= 0) & (ijk < np.array(shape)), axis=2)
         ijk = np.where(ok[..., None], ijk, 0)
         hit = occ[ijk[..., 0], ijk[..., 1], ijk[..., 2]] & ok
-        score = hit.sum(axis=1)
-        k = int(np.argmax(score))
-        if score[k] > best:
-            best = int(score[k])
-            best_T = np.eye(4)
-            best_T[:3, :3] = Rn
-            best_T[:3, 3] = c + dxyz[k]
+        scores[k_y] = hit.sum(axis=1)
+    # Counting within a tolerance makes a plateau of equal scores around the optimum; its first
+    # element (the argmax) sits at a corner of it, biased towards -yaw, -shift. Its centre is not.
+    top = scores.max()
+    iy, im = np.nonzero(scores >= top - max(1.0, 0.01 * top))
+    best_T = np.eye(4)
+    best_T[:3, :3] = _axis_angle(n_w, float(yaws[iy].mean())) @ T[:3, :3]
+    best_T[:3, 3] = c + dxyz[im].mean(axis=0)
     return best_T
 
 
@@ -539,6 +683,9 @@ def register_cloud(
     plane=None,
     source_normals: np.ndarray | None = None,
     target_normals: np.ndarray | None = None,
+    target_view: np.ndarray | None = None,
+    target_origins: np.ndarray | None = None,
+    extra_poses: "Sequence[np.ndarray] | None" = None,
 ) -> Registration:
     """Pose of a cloud given in its camera frame, by registration to a world cloud.
 
@@ -561,7 +708,18 @@ def register_cloud(
         cloud here (``gravity`` only).
     source_normals, target_normals : (n, 3) float or None
         Unused by the search (normals are re-estimated on the down-sampled clouds); accepted so
-        that callers can pass what they have.
+        that callers can pass what they have. ``target_normals`` help find each view's table
+        plane (below).
+    target_view : (m,) int or None
+        The fixed view each target point comes from (``FusedCloud.view``), with
+        ``target_origins`` (``FusedCloud.origins``, (k, 3) float): the table plane that fixes
+        view 4's tilt and height is then the one of the view that sees the table best
+        (:func:`world_table_plane`), not the joint one.
+    extra_poses : sequence of (4, 4) float or None
+        ``gravity`` only: more candidate camera-to-world poses, refined and scored like the
+        search's (the poses found in the recording's other frames: the room does not move, so a
+        pose found where the scene decides is offered to the frames where it does not). With
+        ``config.global_search=False`` they are the only candidates.
 
     Returns
     -------
@@ -586,16 +744,25 @@ def register_cloud(
     o3d.utility.random.seed(config.seed)
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * v, max_nn=30)
     src = to_o3d(src_p, src_c).voxel_down_sample(v)
-    src.estimate_normals(search)
-    src.orient_normals_towards_camera_location(np.zeros(3))
+    if config.method != "gravity" or init is not None:
+        src.estimate_normals(search)
+        src.orient_normals_towards_camera_location(np.zeros(3))
     tgt = to_o3d(tgt_p, target_colors).voxel_down_sample(v)
-    tgt.estimate_normals(search)
+    if config.method != "gravity" or init is not None or plane is None:
+        # The gravity refinement needs normals only on the points above the table (estimated
+        # there, below: on the whole cloud they took ~1.5 s).
+        tgt.estimate_normals(search)
     tp = np.asarray(tgt.points)
     sp_ds = np.asarray(src.points)
     signals: dict = {}
     have_fs = source_depth is not None and source_intrinsics is not None
     method = config.method if init is None else "init"
     n_w = d_w = None
+    if plane is not None and target_view is not None and target_origins is not None and method == "gravity":
+        tv = np.asarray(target_view)
+        plane, vi = world_table_plane(tgt_p, tv, np.asarray(target_origins, float), plane,
+                                      normals=None if target_normals is None else np.asarray(target_normals))
+        signals["table_view"] = -1 if vi is None else vi
     if plane is not None:
         n_w, d_w = np.asarray(plane.normal, float), float(plane.offset)
     if init is not None:
@@ -614,12 +781,25 @@ def register_cloud(
             hyps, info = _gravity_hypotheses(sp_ds, tp, n_w, d_w, config,
                                              (source_depth, source_intrinsics) if have_fs else None)
             signals["source_tables"] = info["source_tables"]
+            for P in ([] if extra_poses is None else extra_poses) if info["tables"] else []:
+                # A pose found in another frame, put on this frame's table (the one it turns
+                # nearest to the world's).
+                P = np.asarray(P, dtype=np.float64)
+                ti = int(np.argmax([(P[:3, :3] @ t[0]) @ n_w for t in info["tables"]]))
+                hyps.append(_onto_table(P, info["tables"][ti][0], info["tables"][ti][1], n_w, d_w))
+                info["table_of"].append(ti)
             if not hyps:
                 signals["fallback"] = ("no table plane in the source within the camera height range "
-                                       f"{config.camera_height} m: features")
+                                       f"{config.camera_height} m: features" if not info["tables"] else
+                                       "no candidate pose (global_search off, no extra_poses): features")
         if not hyps:
             method = "features"
             hyps = _feature_hypotheses(src_p, tgt_p, config)
+            if not src.has_normals():
+                src.estimate_normals(search)
+                src.orient_normals_towards_camera_location(np.zeros(3))
+            if not tgt.has_normals():
+                tgt.estimate_normals(search)
     else:
         hyps = _feature_hypotheses(src_p, tgt_p, config)
     signals["hypotheses"] = len(hyps)
@@ -637,18 +817,69 @@ def register_cloud(
         lo_h, hi_h = config.object_heights
         h_tp = tp @ n_w - d_w
         tgt_obj = tgt.select_by_index(np.nonzero((h_tp > lo_h) & (h_tp < hi_h))[0])
+        if not tgt_obj.has_normals() and len(tgt_obj.points) >= 50:
+            tgt_obj.estimate_normals(search)
         tables = info["tables"]
         src_obj = []
         for n_s, h, _ in tables:
             hs_ = sp_ds @ n_s + h
             src_obj.append(src.select_by_index(np.nonzero((hs_ > lo_h) & (hs_ < hi_h))[0]))
+            if config.mutual_visibility and len(src_obj[-1].points) >= 50:
+                src_obj[-1].estimate_normals(search)
+                src_obj[-1].orient_normals_towards_camera_location(np.zeros(3))
+        tgt_obj_n = None
+        if config.mutual_visibility and target_origins is not None and tgt_obj.has_normals():
+            # Unoriented normals, turned towards the fixed cameras (all on the far side of the
+            # container from the person).
+            tgt_obj_n = np.asarray(tgt_obj.normals).copy()
+            to_cam = np.asarray(target_origins, float).mean(axis=0) - np.asarray(tgt_obj.points)
+            tgt_obj_n[np.einsum("nk,nk->n", tgt_obj_n, to_cam) < 0] *= -1
+    occ_obj = occ_fine = None
     scored = []  # (score, T, fitness, violation)
     for k_h, T in enumerate(hyps):
         T = np.asarray(T, dtype=np.float64)
         if constrained and len(tgt_obj.points) >= 50:
             ti = info["table_of"][k_h]
             so = src_obj[ti]
-            if len(so.points) >= 50:
+            if len(so.points) >= 50 and config.refine == "search":
+                # Coarse to fine over (yaw, shift), maximising the object points that land on the
+                # fixed views' object points: the same quantity the candidates are ranked by.
+                # ICP on these points, started at the true pose (projected on the tables), drifted
+                # 20 degrees on dev_a recording 0 (the fixed views' object points are 1.5-2 m away
+                # and noisy; ICP follows their outliers), where the true pose scored best of all.
+                spo = np.asarray(so.points)
+                if tgt_obj_n is not None and so.has_normals():
+                    # Only what both sides can see: view 4's points facing a fixed camera, the
+                    # fixed views' points facing view 4 (the container's, the arm's far sides
+                    # are seen by one side only and pull the yaw).
+                    org = np.asarray(target_origins, float)
+                    Wp = spo @ T[:3, :3].T + T[:3, 3]
+                    Wn = np.asarray(so.normals) @ T[:3, :3].T
+                    face = np.einsum("nk,nmk->nm", Wn, org[None, :, :] - Wp[:, None, :]) > 0
+                    keep_s = face.any(axis=1)
+                    po = np.asarray(tgt_obj.points)
+                    keep_t = np.einsum("nk,nk->n", tgt_obj_n, T[:3, 3] - po) > 0
+                    if keep_s.sum() >= 50 and keep_t.sum() >= 50:
+                        spo = spo[keep_s]
+                        occ_fine = (_occupancy(po[keep_t], v), _occupancy(po[keep_t], v / 2))
+                    elif occ_fine is None:
+                        occ_fine = (_occupancy(po, v), _occupancy(po, v / 2))
+                elif occ_fine is None:
+                    po = np.asarray(tgt_obj.points)
+                    occ_fine = (_occupancy(po, v), _occupancy(po, v / 2))
+                for k_s, (yd, ys, sh, ss) in enumerate(config.search_refine_steps):
+                    T = _fine_search(T, spo, None, n_w, voxel=v if k_s < 2 else v / 2, yaw_deg=yd, yaw_step_deg=ys,
+                                     shift=sh, shift_step=ss, occupancy=occ_fine[0 if k_s < 2 else 1])
+                for k in config.polish_icp:
+                    # Off by default: on a clean synthetic scene it settles the ~1 degree / 1 cm
+                    # plateau of the count, but on dev_a / dev_b it dragged the true pose (projected
+                    # on the tables) 10-15 degrees away in 3 of 12 recordings.
+                    r = reg.registration_icp(so, tgt_obj, k * v, T,
+                                             reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=k * v)),
+                                             reg.ICPConvergenceCriteria(max_iteration=15))
+                    T = _onto_table(r.transformation, tables[ti][0], tables[ti][1], n_w, d_w)
+                f = float(reg.evaluate_registration(so, tgt_obj, 1.5 * v, T).fitness)
+            elif len(so.points) >= 50:
                 for k in config.icp_scales:
                     dist = k * v
                     r = reg.registration_icp(so, tgt_obj, dist, T,
@@ -656,8 +887,10 @@ def register_cloud(
                                              reg.ICPConvergenceCriteria(max_iteration=15))
                     T = _onto_table(r.transformation, tables[ti][0], tables[ti][1], n_w, d_w)
                 if config.fine_search:
+                    if occ_obj is None:
+                        occ_obj = _occupancy(np.asarray(tgt_obj.points), v / 2)
                     T = _fine_search(T, np.asarray(so.points), np.asarray(tgt_obj.points), n_w, voxel=v / 2,
-                                     yaw_deg=config.fine_yaw_deg)
+                                     yaw_deg=config.fine_yaw_deg, occupancy=occ_obj)
                 scale = 1.0
                 if config.estimate_scale:
                     # A D435's depth scale is off by up to ~2 % (calibration drift): at 0.5-1 m
@@ -691,7 +924,8 @@ def register_cloud(
         if not np.all((T[:3, 3] >= room_lo) & (T[:3, 3] <= room_hi)):
             s *= 0.1
         scored.append((s, T, f, viol))
-    scored.sort(key=lambda x: -x[0])
+    _DEBUG["scored"] = scored  # every candidate (before sorting), for the benches' diagnostics
+    scored = sorted(scored, key=lambda x: -x[0])
     best_s, T = scored[0][0], scored[0][1]
     second = 0.0
     for s, T2, _, _ in scored[1:]:

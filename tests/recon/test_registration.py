@@ -177,3 +177,79 @@ def test_projected_mask_covers_the_points_and_drops_hidden_ones():
     assert 25 * 25 < m.sum() < 36 * 36 and m[120, 160] and not m[0, 0]
     depth = np.full((240, 320), 0.5, np.float32)  # something 0.5 m ahead hides the square
     assert project_points_mask(square, np.eye(4), intr, depth=depth).sum() == 0
+
+
+def _plane_patch(rng, n, normal, offset, lo, hi, noise=0.002):
+    """n noisy points of the plane ``normal . x = offset`` over the xy box [lo, hi]."""
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    xy = rng.uniform(lo, hi, size=(n, 2))
+    z = (offset - xy @ normal[:2]) / normal[2]
+    return np.column_stack([xy, z + rng.normal(0, noise, n)])
+
+
+def test_world_table_plane_takes_the_view_that_sees_the_table_best():
+    """A near, steep view with the right plane against a far, grazing one whose plane is tilted."""
+    from recon.clouds import Plane
+    from recon.registration import world_table_plane
+
+    rng = np.random.default_rng(7)
+    good = _plane_patch(rng, 4000, (0, 0, 1), 0.05, (-0.3, -0.3), (0.3, 0.3))
+    tilted = np.array([np.sin(np.radians(3.0)), 0.0, np.cos(np.radians(3.0))])
+    bad = _plane_patch(rng, 6000, tilted, 0.05, (-0.4, -0.4), (0.4, 0.4))
+    points = np.concatenate([good, bad])
+    view = np.r_[np.zeros(len(good), int), np.ones(len(bad), int)]
+    origins = np.array([[0.0, -0.3, 0.9], [2.0, 0.0, 0.35]])  # view 0 above, view 1 far and low
+    joint = Plane(normal=np.array([np.sin(np.radians(1.8)), 0, np.cos(np.radians(1.8))]), offset=0.05, inlier_rms=0.0)
+    plane, vi = world_table_plane(points, view, origins, joint)
+    assert vi == 0
+    assert np.degrees(np.arccos(np.clip(plane.normal @ [0, 0, 1], -1, 1))) < 0.3
+    assert abs(plane.offset - 0.05) < 0.003
+    # No view's own plane near the joint one: the joint plane is kept, and the caller is told.
+    far = Plane(normal=np.array([0.0, 0.0, 1.0]), offset=0.5, inlier_rms=0.0)
+    assert world_table_plane(points, view, origins, far)[1] is None
+
+
+def test_source_table_refit_removes_a_ransac_tilt():
+    from recon.registration import RegistrationConfig, _refit_source_table
+
+    rng = np.random.default_rng(8)
+    n_true = np.array([0.0, -1.0, -1.0]) / np.sqrt(2.0)  # towards the camera, camera 0.5 m above
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(n_true, e1)
+    ab = rng.uniform(-0.4, 0.4, size=(5000, 2))
+    pts = -0.5 * n_true + ab[:, :1] * e1 + ab[:, 1:] * e2 + rng.normal(0, 0.002, (5000, 1)) * n_true
+    pts = pts[pts[:, 2] > 0.1]
+    n_bad = n_true + 0.03 * e1  # a RANSAC plane ~1.7 degrees off
+    n_bad /= np.linalg.norm(n_bad)
+    n, h = _refit_source_table(pts, n_bad, 0.5, RegistrationConfig())
+    assert np.degrees(np.arccos(np.clip(n @ n_true, -1, 1))) < 0.3 and abs(h - 0.5) < 0.003
+    n0, h0 = _refit_source_table(pts, n_bad, 0.5, RegistrationConfig(table_refit_band=0.0))
+    assert np.allclose(n0, n_bad) and h0 == 0.5
+
+
+def test_a_pose_from_another_frame_is_refined_when_offered():
+    """global_search off: only the offered pose (3 degrees, 2 cm off) is refined, and it comes closer.
+
+    (The refinement's count of points within a voxel is flat over ~1 degree / 1 cm on this sparse
+    scene: the bound is that, not the 2 degrees / 1 cm target.)"""
+    from recon.clouds import fit_table_plane
+
+    rng = np.random.default_rng(3)
+    world = _table_scene(rng)
+    target = world[world[:, 1] < 0.45]
+    plane = fit_table_plane(target, None)
+    truth = _worn_pose((0.15, -0.1, 0.5), (0.3, 0.35, 0.15), plane.normal)
+    src = _to_camera(_table_scene(rng) + rng.normal(0, 0.002, size=world.shape), truth)
+    seen = (src[:, 2] > 0.2) & (np.abs(src[:, 0]) < 0.8 * src[:, 2]) & (np.abs(src[:, 1]) < 0.5 * src[:, 2])
+    off = _pose(3.0, plane.normal, (0.0, 0.0, 0.0)) @ truth
+    off[:3, 3] += (0.015, -0.012, 0.0)
+    r = register_cloud(src[seen], target, plane=plane, extra_poses=[off],
+                       config=RegistrationConfig(global_search=False))
+    assert r.method == "gravity" and r.signals["hypotheses"] == 1, r.signals
+    ang, dist = pose_error(r.pose, truth)
+    ang0, dist0 = pose_error(off, truth)
+    assert ang < 2.0 and dist < 0.015 and ang < ang0 and dist < dist0, (ang, dist, ang0, dist0)
+    r = register_cloud(src[seen], target, plane=plane,
+                       config=RegistrationConfig(global_search=False, hypotheses=1, ransac_iterations=500,
+                                                 icp="point_to_plane"))
+    assert r.method == "features" and "no candidate pose" in r.signals["fallback"]
