@@ -8,6 +8,7 @@ then
 
     python bench/bench_capacity.py /tmp/cap_synth [--masks visible|amodal|depth] [--frames 0 1 2]
         [--estimators lode auto ...] [--points] [--lode-speed] [--cache DIR] [--ids 000000 ...]
+        [--json OUT.json]
 
 (``auto`` uses the points, when given, only to tell a transparent container: its depth misses
 the fitted surface, and it gets a glass's walls.)
@@ -30,7 +31,10 @@ Prints the CORSMAL capacity score ``mean(exp(-|est - gt| / gt))`` (-1 scores 0) 
 overall and per container kind, the median relative error, failures and seconds per recording,
 and the time of the whole ``estimate_capacity`` call per recording (every estimator asked; the
 silhouette estimators and ``auto`` share their fits within a call, so an estimator's own seconds
-depend on which ran before it: the total is the number to compare).
+depend on which ran before it: the total is the number to compare), in wall and in CPU seconds
+(``time.process_time``; with the load average: on a shared machine the CPU time is the number to
+read), and ``auto``'s family (box or round) per true kind. ``--json`` keeps every recording's
+estimates, statuses, reasons and times.
 """
 
 from __future__ import annotations
@@ -107,6 +111,7 @@ def save_observation(obs: CapacityObservation, path: Path) -> None:
                 d[f"f{i}_normals"] = np.asarray(f.normals, np.float32)
         if f.table is not None:
             d[f"f{i}_table_n"], d[f"f{i}_table_d"] = np.asarray(f.table[0]), np.array(f.table[1])
+        d[f"f{i}_point_stride"] = np.array(int(f.point_stride))
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **d)
     tmp.replace(path)
@@ -125,7 +130,9 @@ def load_observation(path: Path, frames: list[int] | None = None) -> CapacityObs
             masks[v] = z[f"f{i}_{v}_mask"]
         get = (lambda k: z[k].astype(float) if k in z else None)
         table = (z[f"f{i}_table_n"], float(z[f"f{i}_table_d"])) if f"f{i}_table_n" in z else None
-        out.append(FrameObservation(cams, masks, get(f"f{i}_points"), get(f"f{i}_normals"), table))
+        stride = int(z[f"f{i}_point_stride"]) if f"f{i}_point_stride" in z else 1
+        out.append(FrameObservation(cams, masks, get(f"f{i}_points"), get(f"f{i}_normals"), table,
+                                    point_stride=stride))
     return CapacityObservation(tuple(out))
 
 
@@ -157,6 +164,8 @@ def main() -> None:
                     help="give the estimators depth points (name the *_points estimators to run them)")
     ap.add_argument("--lode-speed", action="store_true", help="time the per-point loop port against the vectorised scan")
     ap.add_argument("--verbose", action="store_true")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="write every recording's estimates (capacity, status, family, seconds) here")
     args = ap.parse_args()
     est = list(args.estimators)
 
@@ -164,7 +173,9 @@ def main() -> None:
     rel = defaultdict(list)
     fails = defaultdict(int)
     secs = defaultdict(list)
-    total = []
+    total, cpu = [], []
+    family = defaultdict(lambda: defaultdict(int))  # auto's family (box / round) per true kind
+    rows = []
     ids = args.ids or _ids(args.root)
     for rid in ids:
         if args.masks == "depth":
@@ -173,9 +184,17 @@ def main() -> None:
             obs, scene = observation(args.root, rid, masks=args.masks, frames=args.frames, points=args.points)
         gt = scene["capacity_m3"]
         kind = scene["container"]["kind"]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = estimate_capacity(obs, estimators=est, box_capacity="cavity")
         total.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        if "auto" in res:
+            a = res["auto"]
+            fam = "failed" if a.status != "ok" else ("box" if a.kind == "box" else "round")
+            family[kind][fam] += 1
+        rows.append({"id": rid, "kind": kind, "gt_m3": gt, "wall_s": total[-1], "cpu_s": cpu[-1],
+                     "estimates": {n: {"capacity_m3": r.capacity, "status": r.status, "reason": r.reason,
+                                       "kind": r.kind, "seconds": r.seconds} for n, r in res.items()}})
         line = [f"{rid} {kind:8s} gt {gt * 1e6:7.1f} mL"]
         for name, r in res.items():
             s = float(np.exp(-abs(r.capacity - gt) / gt)) if r.status == "ok" else 0.0
@@ -202,6 +221,16 @@ def main() -> None:
         per = " | ".join(f"{np.mean(d[k]):.3f} (n={len(d[k])})" for k in kinds)
         med = np.median(rel[name]) if rel[name] else float("nan")
         print(f"| {name} | {np.mean(d['all']):.3f} | {per} | {med:+.3f} | {fails[name]} | {np.mean(secs[name]):.3f} |")
+    if family:
+        print("\nauto's family per true kind (box / round / failed): " + ", ".join(
+            f"{k} {family[k]['box']}/{family[k]['round']}/{family[k]['failed']}" for k in sorted(family)))
+    if args.json is not None:
+        args.json.write_text(json.dumps(rows, indent=1))
+    c = np.array(cpu)
+    import os
+
+    print(f"\nestimate_capacity CPU (time.process_time): {c.mean():.3f} s / recording (median "
+          f"{np.median(c):.3f}, max {c.max():.3f}); load average {os.getloadavg()[0]:.1f}")
     t = np.array(total)
     print(f"\nestimate_capacity, all {len(est)} estimators together: {t.mean():.3f} s / recording "
           f"(median {np.median(t):.3f}, max {t.max():.3f}; {len(args.frames)} frame(s), "

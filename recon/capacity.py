@@ -29,7 +29,9 @@ import numpy as np
 from calib.camera import Camera
 
 from .fit_points import PointFit, fit_box_points, fit_revolution_points, fit_round_points
-from .fit_silhouettes import MaskField, SilhouetteFit, fit_silhouettes, initial_guess, revolution_from_fit
+from .fit_points import section_test
+from .fit_silhouettes import (MaskField, SilhouetteFit, fit_silhouettes, initial_guess, revolution_from_fit,
+                              silhouette_iou)
 from .lode import lode
 from .primitives import Box, Primitive, Revolution
 
@@ -97,6 +99,9 @@ class FrameObservation:
     points: np.ndarray | None = None
     normals: np.ndarray | None = None
     table: tuple[np.ndarray, float] | None = None
+    point_stride: int = 1
+    """The points were back-projected from every ``point_stride``-th pixel in both directions
+    (one point per ``point_stride**2`` mask pixels at most)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,8 +227,12 @@ class _Frame:
     profile): each fit is made once per frame and view set, and each mask's distance field once.
     """
 
-    def __init__(self, frame: FrameObservation):
+    def __init__(self, frame: FrameObservation, previous: "_Frame | None" = None):
         self.frame = frame
+        self.previous = previous
+        self.warm = False
+        self.area_ratio: dict[str, float] = {}
+        """Each view's mask area over its median over the frames (three frames or more)."""
         names, cams, masks = _views(frame)
         keep = [i for i, m in enumerate(masks) if np.count_nonzero(m) >= 20]
         self.names = [names[i] for i in keep]
@@ -236,11 +245,34 @@ class _Frame:
         self._start: tuple | None = None
 
     def start(self):
-        """(LoDE frustum start or None, its IoU per view), once per frame."""
+        """(frustum start or None, its IoU per view), once per frame.
+
+        With :data:`WARM_START` set, the previous frame's frustum when it explained its masks
+        well and still overlaps these (its refit then gets fewer iterations); else (the default)
+        LoDE's (:func:`recon.fit_silhouettes.initial_guess`).
+        """
         if self._start is None:
-            self._start = (None, np.zeros(len(self.cams))) if len(self.cams) < 2 else \
-                initial_guess(self.cams, self.masks, self.up)
+            if len(self.cams) < 2:
+                self._start = (None, np.zeros(len(self.cams)))
+                return self._start
+            warm = self._warm_start()
+            if warm is not None:
+                self._start, self.warm = warm, True
+            else:
+                self._start = initial_guess(self.cams, self.masks, self.up)
         return self._start
+
+    def _warm_start(self):
+        prev = self.previous
+        if WARM_START is None or prev is None or prev.names != self.names or prev._start is None:
+            return None
+        fit = prev._fits.get(("frustum", tuple(range(len(prev.cams))), ""))
+        if fit is None or fit.status != "ok" or float(np.mean(fit.iou)) < WARM_START[0]:
+            return None
+        iou = silhouette_iou(fit.primitive, self.cams, self.masks)
+        if float(np.median(iou)) < WARM_START[1]:
+            return None
+        return fit.primitive, iou
 
     @property
     def fields(self) -> list[MaskField]:
@@ -253,7 +285,7 @@ class _Frame:
                 [self.fields[i] for i in views])
 
     def fit(self, kind: str, views: tuple[int, ...] | None = None, *, init: Primitive | None = None,
-            tag: str = "", points: np.ndarray | None = None) -> SilhouetteFit:
+            tag: str = "", points: np.ndarray | None = None, **options) -> SilhouetteFit:
         """Silhouette fit of ``kind`` on ``views`` (indices; all by default), memoised by ``tag``."""
         views = tuple(range(len(self.cams))) if views is None else tuple(views)
         key = (kind, views, tag)
@@ -269,8 +301,9 @@ class _Frame:
                                                         "no start: LoDE found no circle inside the masks")
                         return self._fits[key]
                 cams, masks, fields = self.subset(views)
+                opts = {"box_starts": BOX_STARTS, **({"max_nfev": WARM_NFEV} if self.warm else {}), **options}
                 self._fits[key] = fit_silhouettes(cams, masks, kind=kind, up=self.up, init=init, fields=fields,
-                                                  points=points, loss=SILHOUETTE_LOSS, box_starts=BOX_STARTS)
+                                                  points=points, loss=SILHOUETTE_LOSS, **opts)
         return self._fits[key]
 
     def memo(self, key, make):
@@ -364,11 +397,11 @@ def _silhouettes_frame(fd: _Frame, obs, shape: str, walls, box_capacity) -> _Fra
     elif shape == "cylinder":
         # Started from the frustum fit: a few iterations from there instead of a fit from LoDE.
         fr = fd.fit("frustum")
-        fit = fd.fit("cylinder", init=fr.primitive, tag="from-frustum") if fr.status == "ok" else fr
+        fit = fd.fit("cylinder", init=fr.primitive, tag="from-frustum", max_nfev=WARM_NFEV) if fr.status == "ok" else fr
     elif shape == "box":
-        # Started from the frustum fit, as auto's box (the same fit, made once).
+        # Started as auto's box (the same fit, made once).
         fr = fd.fit("frustum")
-        fit = fd.fit("box", init=fr.primitive, tag="from-frustum") if fr.status == "ok" else fr
+        fit = _box_fit(fd, obs, tuple(range(len(fd.cams))), fr) if fr.status == "ok" else fr
     else:
         fit = fd.fit(shape)
     if fit.status != "ok":
@@ -380,8 +413,47 @@ def _penalised(f: SilhouetteFit) -> float:
     # Misfit is 1 - mean IoU over the views (global, unlike the robust pixel residuals, which
     # forgive what they take for occlusion); 5 % more allowed per extra parameter beyond a
     # cylinder's 7.
-    return (1.0 - float(np.mean(f.iou))) * (1 + 0.05 * (f.n_params - 7))
+    return (1.0 - float(np.mean(f.iou))) * (1 + PARAM_PENALTY * (f.n_params - 7))
 
+
+PARAM_PENALTY = 0.05
+"""The misfit's complexity penalty per parameter beyond a cylinder's 7 (see :func:`_penalised`).
+0.1 called fewer round containers boxes on dev sets 501 / 502 (depth masks of 21:37 UTC; 3 of
+30 and one failed, instead of 9, transparent ones the points cannot decide) but lowered ``auto`` from 0.768 /
+0.751 to 0.762 / 0.745: the round fits of those masks were no nearer the truth."""
+
+
+FAMILY_DEPTH = 0.65
+"""A frame's depth points decide ``auto``'s family (box or round) when they number at least this
+fraction of its masks' (eroded) pixels: an opaque surface (through glass the depth is the
+background, lost in patches). On dev sets 501/502 (depth masks of 21:37 UTC) the opaque
+containers read 0.66-0.96, the transparent 0.11-0.61."""
+FAMILY_VOTE = 0.15
+"""``auto`` takes the family the points vote for (:meth:`recon.fit_points.SectionTest.vote`,
+summed over the frames, when most frames are opaque) when the sum's magnitude is at least this
+(the points 14 % closer to one surface than to the other), else the silhouettes decide. On dev
+sets 501/502 (depth masks of 21:37 UTC, 53 opaque frames) the boxes' sums were +0.9 to +3.0,
+the opaque round containers' -0.2 to -2.6, two cups' -0.11 and +0.05 (left to the silhouettes)."""
+MASK_GROWTH: tuple[float, float] | None = None
+"""With three frames or more, a view whose mask is more than the first number times (or less
+than the second) its median area over the frames is dropped from that frame's ``auto`` fit
+(three views or more). Off: (1.6, 0.55) lowered ``auto`` on dev sets 501 / 502 (depth masks of
+21:37 UTC) from 0.768 / 0.751 to 0.764 / 0.733."""
+WARM_START: tuple[float, float] | None = None
+"""When set, a frame's fits start from the previous frame's (frustum, and ``auto``'s box) when
+those explained their masks with a mean IoU of at least the first number and the frustum
+overlaps this frame's masks with a median IoU of at least the second; else (and by default) from
+LoDE. Off: (0.6, 0.5) lowered ``auto`` on dev sets 501 / 502 (depth masks of 22:45 UTC) from
+0.767 / 0.801 to 0.760 / 0.784 for no CPU time measurably saved (frames started from one another
+are no longer independent, and the median over them no longer rejects one frame's error)."""
+POINT_BOX_STARTS = 1
+"""Box starts refined when the points give the yaw (it and a quarter turn on, the one with the
+lower starting cost refined: on dev set 502 both converged to the same box)."""
+WARM_NFEV = 10
+"""Residual evaluations per least-squares run in a frame started warm (every silhouette fit of
+that frame; 20 otherwise), and for the cylinder started from the frustum. Fits run to this cap
+(they rarely meet the tolerances first): 20 instead gave ``auto`` 0.766 / 0.759 on dev sets
+501 / 502 (depth masks of 21:37 UTC; 0.768 / 0.751 with 10) for 35 % more CPU time."""
 
 OUTLIER_START = (0.2, 0.4)
 """Before fitting, a view whose mask overlaps the LoDE start (placed by the other views) with
@@ -407,8 +479,8 @@ TRANSPARENT_DEPTH = 0.87
 of the pixels of its masks eroded by 2 px (what :func:`recon.masks.container_points` keeps: one
 point per valid depth pixel, less the hand's): depth through glass is lost in patches. On dev
 sets 501/502 (depth masks, median over 3 frames) the transparent containers read 0.62-0.95 and
-0.71-0.88, the opaque ones 0.83-0.97 and 0.92-0.96. It needs points one per pixel (no voxel
-down-sampling)."""
+0.71-0.88, the opaque ones 0.83-0.97 and 0.92-0.96. It needs points one per sampled pixel (no
+voxel down-sampling; :attr:`FrameObservation.point_stride` says how the pixels were sampled)."""
 TRANSPARENT_KIND: str | None = None
 """The walls ``auto`` would give a transparent round container that shows no stem; None keeps
 the ``round`` (cup) walls. Transparency does not tell a glass from a clear plastic cup: on dev
@@ -428,7 +500,7 @@ def _valid_depth_fraction(fd: "_Frame", pts: np.ndarray) -> float:
 
     kernel = np.ones((5, 5), np.uint8)
     area = sum(int(np.count_nonzero(cv2.erode(m.astype(np.uint8), kernel))) for m in fd.masks)
-    return len(pts) / max(area, 1)
+    return len(pts) * int(fd.frame.point_stride) ** 2 / max(area, 1)
 
 
 @dataclass
@@ -442,6 +514,12 @@ class _AutoFrame:
     reason: str = ""
     notes: tuple[str, ...] = ()
     transparent: bool | None = None
+    vote: float = 0.0
+    """The depth points' vote for the family: > 0 box, < 0 round, 0 none or undecided."""
+    opaque: bool = False
+    """Depth on at least :data:`FAMILY_DEPTH` of the masks."""
+    points: np.ndarray | None = None
+    """The points the fits use (None: silhouettes only)."""
 
 
 def _auto_fits(fd: _Frame, obs) -> _AutoFrame:
@@ -463,6 +541,17 @@ def _auto_fits(fd: _Frame, obs) -> _AutoFrame:
         if bad:
             views = tuple(i for i in views if i not in bad)
             notes += [f"view {fd.names[i]} dropped (start IoU {iou0[i]:.2f} vs {med:.2f})" for i in bad]
+    if len(views) >= 3 and MASK_GROWTH is not None:
+        # A view's mask much larger (or smaller) than the same view's in the other frames took
+        # something along (the forearm, the person behind) or lost the container: the container
+        # does not change size, and it moves little between frames.
+        grown = [i for i in views if fd.area_ratio.get(fd.names[i], 1.0) > MASK_GROWTH[0]
+                 or fd.area_ratio.get(fd.names[i], 1.0) < MASK_GROWTH[1]]
+        grown = sorted(grown, key=lambda i: -abs(np.log(fd.area_ratio[fd.names[i]])))[: len(views) - 2]
+        if grown:
+            views = tuple(i for i in views if i not in grown)
+            notes += [f"view {fd.names[i]} dropped (mask {fd.area_ratio[fd.names[i]]:.2f} x its median over "
+                      "the frames)" for i in grown]
     fr = fd.fit("frustum", views, init=start if len(views) < len(fd.cams) else None)
     if fr.status != "ok":
         return _AutoFrame(reason=fr.reason)
@@ -478,6 +567,7 @@ def _auto_fits(fd: _Frame, obs) -> _AutoFrame:
                 views, fr = kept, again
     pts, _ = _points(fd.frame, obs)
     transparent = obs.transparent
+    vote, yaws, opaque = _section(fd, obs, fr)
     if pts is not None:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         valid = _valid_depth_fraction(fd, pts)
@@ -494,19 +584,73 @@ def _auto_fits(fd: _Frame, obs) -> _AutoFrame:
         again = fd.fit("frustum", views, init=fr.primitive, tag="points", points=pts)
         if again.status == "ok":
             fr = again
-    out = _AutoFrame(views=views, round=fr, frustum=fr, notes=tuple(notes), transparent=transparent)
-    if obs.kind in (None, "box"):
-        bx = fd.fit("box", views, init=fr.primitive, tag="from-frustum" + ("+points" if pts is not None else ""),
-                    points=pts)
+    return _AutoFrame(views=views, round=fr, frustum=fr, notes=tuple(notes), transparent=transparent, vote=vote,
+                      opaque=opaque, points=pts)
+
+
+def _section(fd: _Frame, obs, fr: SilhouetteFit) -> tuple[float, tuple[float, float] | None, bool]:
+    """(the points' family vote, the box yaws they show or None, opaque) about a frustum fit.
+
+    Only where the depth covers most of the masks (:data:`FAMILY_DEPTH`: an opaque surface,
+    whose shape the points show); once per frame and fit.
+    """
+    def make():
+        pts, _ = _points(fd.frame, obs)
+        if pts is None or fr.status != "ok":
+            return 0.0, None, False
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if _valid_depth_fraction(fd, pts) < FAMILY_DEPTH:
+            return 0.0, None, False
+        sec = section_test(pts, fr.primitive)
+        if sec.status != "ok":
+            return 0.0, None, True
+        vote = sec.vote(0.5 * max(fr.primitive.width_top, fr.primitive.width_bottom))
+        return (vote if obs.kind is None else 0.0), (sec.yaw, sec.yaw + np.pi / 2), True
+
+    return fd.memo(("section", id(fr)), make)
+
+
+def _box_fit(fd: _Frame, obs, views: tuple[int, ...], fr: SilhouetteFit,
+             pts: np.ndarray | None = None) -> SilhouetteFit:
+    """The frame's box on ``views``: from the previous frame's box when that fitted well, else
+    from the frustum at the yaw the depth points show (and a quarter turn on), else at six yaws."""
+    more = "+points" if pts is not None else ""
+    warm = _previous_box(fd, views)
+    if warm is not None:
+        return fd.fit("box", views, init=warm, tag="warm" + more, points=pts)
+    _, yaws, _ = _section(fd, obs, fr)
+    if yaws is not None:
+        return fd.fit("box", views, init=fr.primitive, tag="points-yaw" + more, points=pts, box_yaws=yaws,
+                      box_starts=POINT_BOX_STARTS)
+    return fd.fit("box", views, init=fr.primitive, tag="from-frustum" + more, points=pts)
+
+
+def _family_fits(fd: _Frame, obs, out: _AutoFrame, need: tuple[str, ...]) -> None:
+    """The box (:func:`_box_fit`) and the profile of revolution of a frame, those of the
+    families in ``need`` only."""
+    views, fr, pts = out.views, out.frustum, out.points
+    if "box" in need:
+        bx = _box_fit(fd, obs, views, fr, pts)
         if bx.status == "ok":
             out.box = bx
-    if obs.kind != "box":
+    if "round" in need:
         rev = fd.revolution(views, fr)
         if rev.status == "ok":
             stem = isinstance(rev.primitive, Revolution) and rev.primitive.stem_height > 0
             if stem or rev.iou.mean() > fr.iou.mean() + 0.02:
                 out.round = rev
-    return out
+
+
+def _previous_box(fd: _Frame, views: tuple[int, ...]) -> Primitive | None:
+    """The previous frame's box (``auto``'s, on the same views) when it explained its masks well."""
+    prev = fd.previous
+    if prev is None or not fd.warm or prev.names != fd.names:
+        return None
+    for key, fit in prev._fits.items():
+        if (key[0] == "box" and key[1] == views and isinstance(fit, SilhouetteFit) and fit.status == "ok"
+                and float(np.mean(fit.iou)) >= WARM_START[0]):
+            return fit.primitive
+    return None
 
 
 def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
@@ -519,12 +663,34 @@ def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
             fits.append(_AutoFrame(reason=f"{type(e).__name__}: {e}"))
     # One family for the recording: the container does not change between frames, a per-frame
     # choice flips where one frame's masks are poor.
-    both = [f for f in fits if f.round is not None and f.box is not None]
+    have = [f for f in fits if f.frustum is not None]
+    # The points speak for the family only when most frames' depth covers the masks (an opaque
+    # container): a frame of a glass whose depth happens to cover its masks shows the background.
+    opaque = [f for f in fits if f.opaque]
+    votes = float(sum(f.vote for f in have)) if len(opaque) * 2 > len(fits) else 0.0
+    why = ""
+    family: str | None = None
     if obs.kind == "box":
         family = "box"
     elif obs.kind is not None:
         family = "round"
-    elif both:
+    elif have and abs(votes) >= FAMILY_VOTE:
+        # The depth points of an opaque container show its surface: flat faces at right angles
+        # or a surface of revolution (recon.fit_points.section_test); that decides, not how
+        # well a shape explains masks that may hold a forearm.
+        family = "box" if votes > 0 else "round"
+        why = f"family {family} from the depth points (vote {votes:+.2f})"
+    # Only the family chosen is fitted further (the other's fits would cost a third of the time).
+    need = (family,) if family is not None else ("box", "round")
+    for fd, f in zip(frames, fits):
+        if f.frustum is None:
+            continue
+        try:
+            _family_fits(fd, obs, f, need)
+        except (ValueError, np.linalg.LinAlgError) as e:  # a degenerate fit, reported
+            f.notes = f.notes + (f"{'/'.join(need)} fit failed: {type(e).__name__}: {e}",)
+    both = [f for f in fits if f.round is not None and f.box is not None]
+    if family is None and both:
         # Voted by the frames whose masks the fits explain about as well as the best frame's
         # (a frame whose masks took the forearm must not pick the shape).
         q = np.array([max(np.mean(f.box.iou), np.mean(f.round.iou)) for f in both])
@@ -533,7 +699,8 @@ def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
         # stemmed glass to the box.
         d = [_penalised(f.box) - min(_penalised(f.round), _penalised(f.frustum)) for f in good]
         family = "box" if float(np.sum(d)) < 0 else "round"
-    else:
+        why = f"family {family} from the silhouettes (misfit box - round {float(np.sum(d)):+.3f}; points {votes:+.2f})"
+    elif family is None:
         family = "round" if any(f.round is not None for f in fits) else "box"
     # Transparency is the recording's: most frames' depth passes through the container.
     seen = [f.transparent for f in fits if f.transparent is not None]
@@ -560,7 +727,7 @@ def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
         if TRANSPARENT_KIND and clear and obs.kind is None and _kind_of(fit.primitive, obs) == "round":
             kind = TRANSPARENT_KIND
         r = _from_primitive(fit.primitive, obs, walls, box_capacity, kind=kind,
-                            quality=float(np.mean(fit.iou)), notes=f.notes)
+                            quality=float(np.mean(fit.iou)), notes=((why,) if why else ()) + f.notes)
         if _implausible(r) and fit is not f.frustum and f.frustum is not None and family == "round":
             # The profile of this frame's masks is not a container (a stem cut by a notch, a
             # collapsed slice): the frustum fitted to the same masks stands, and says so.
@@ -573,11 +740,13 @@ def _auto(frames: list[_Frame], obs, walls, box_capacity) -> list[_FrameResult]:
     return out
 
 
-PLAUSIBLE_CAPACITY = (5e-6, 2e-2)
-"""Capacities (m^3) a hand-held container can have: 5 mL to 20 L (CCM's span 128 mL to 3.2 L).
-A fit outside is a failed fit (a wall thicker than the fitted radius, a collapsed silhouette),
-reported as such; no value is put in its place."""
-PLAUSIBLE_SIZE = (0.01, 0.6)
+PLAUSIBLE_CAPACITY = (5e-6, 6e-3)
+"""Capacities (m^3) a container held and handed over in one hand can have: 5 mL to 6 L (a full
+6 L container weighs ~6 kg; CCM's span is 128 mL to 3.2 L). A fit outside is a failed fit (a
+wall thicker than the fitted radius, a collapsed silhouette, masks that hold the person behind:
+on dev set 501 one glass's masks gave 17-18 L in every frame), reported as such and left out of
+the median; no value is put in its place."""
+PLAUSIBLE_SIZE = (0.01, 0.45)
 """Heights and widths (m) a hand-held container can have."""
 
 
@@ -676,8 +845,15 @@ def estimate_capacity(
     frustum explains far worse than the others (:data:`OUTLIER_VIEW`) is dropped (three views or
     more; the reason says which); a frustum, a box (started from it) and a profile of revolution
     (about the frustum's axis: kept when it shows a stem or fits clearly better) are fitted.
-    Over frames: one family, box or round, for the recording (the complexity-penalised misfit
-    summed over the well-explained frames), then the median of those frames' capacities.
+    Over frames: one family, box or round, for the recording: where most frames are opaque
+    (depth on :data:`FAMILY_DEPTH` of the masks) the depth points' cross-section decides
+    (:func:`recon.fit_points.section_test`: flat faces at right angles, or a surface of
+    revolution; :data:`FAMILY_VOTE`), else the complexity-penalised silhouette misfit summed over
+    the well-explained frames; only the chosen family is fitted further when the points
+    decided. Then the median of the frames' capacities. A box starts at the yaw the points show
+    (else at six yaws); later frames can start from the previous frame's frustum and box
+    (:data:`WARM_START`, off by default; :data:`WARM_NFEV`). A fit outside :data:`PLAUSIBLE_CAPACITY` or
+    :data:`PLAUSIBLE_SIZE` fails and is left out, with the reason.
     Transparency is read from the data (:data:`TRANSPARENT_DEPTH`): a transparent container's
     points are not used.
     """
@@ -688,7 +864,17 @@ def estimate_capacity(
     if walls:
         w.update(walls)
     out: dict[str, CapacityEstimate] = {}
-    frames = [_Frame(f) for f in observation.frames]
+    frames: list[_Frame] = []
+    for f in observation.frames:
+        frames.append(_Frame(f, frames[-1] if frames else None))
+    if len(frames) >= 3:
+        areas: dict[str, list[float]] = {}
+        for fd in frames:
+            for v, m in zip(fd.names, fd.masks):
+                areas.setdefault(v, []).append(float(np.count_nonzero(m)))
+        for fd in frames:
+            fd.area_ratio = {v: float(np.count_nonzero(m)) / max(float(np.median(areas[v])), 1.0)
+                             for v, m in zip(fd.names, fd.masks) if len(areas[v]) >= 3}
     for name in estimators:
         t0 = time.perf_counter()
         if not observation.frames:

@@ -15,6 +15,10 @@ Axis hypotheses (never PCA alone, which fails on squat cups): the prior ``up``; 
 most perpendicular to the normals (RANSAC on pairs of normals, whose cross product is the axis
 of any surface of revolution they both lie on); a fixed set of directions over the hemisphere.
 Each is scored by a robust circle fit of the points projected along it, the best few are refined.
+
+Box or body of revolution (:func:`section_test`): about a given axis (a silhouette fit's), the
+visible surface of a body of revolution is a frustum's, a box's the sides of a rectangle; the
+points' distances to the best of each say which.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ __all__ = [
     "fit_box_points",
     "fit_revolution_points",
     "point_residuals",
+    "SectionTest",
+    "section_test",
 ]
 
 
@@ -359,3 +365,147 @@ def fit_revolution_points(points: np.ndarray, around: Primitive, *, n_bins: int 
     rms = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("nan")
     return PointFit("revolution", prim, "ok", "", rms=rms, inliers=float(inl.mean()),
                     n_params=8 + n_bins)
+
+
+@dataclass(frozen=True, eq=False)
+class SectionTest:
+    """Box or body of revolution, from the container points' cross-section about an axis.
+
+    Attributes
+    ----------
+    status : {"ok", "failed"}
+    reason : str
+    circle : float
+        Median distance (m) of the points to the best circle of the cross-section.
+    rectangle : float
+        Median distance (m) of the points to the nearest side of the best rectangle.
+    radius : float
+        The circle's radius, m.
+    yaw : float
+        The rectangle's orientation about the axis, radians, in the ``pose_from_axis`` frame of
+        ``around``'s axis (a box's width direction).
+    n_points : int
+    """
+
+    status: Literal["ok", "failed"]
+    reason: str = ""
+    circle: float = float("nan")
+    rectangle: float = float("nan")
+    radius: float = float("nan")
+    yaw: float = float("nan")
+    n_points: int = 0
+
+    def vote(self, reference_radius: float, *, flat: float = 2.5) -> float:
+        """> 0 for a box, < 0 for a body of revolution: the log of the ratio of the circle's
+        median residual to the rectangle's, clipped to [-1, 1]; 0 when the test failed.
+
+        A circle wider than ``flat`` x ``reference_radius`` (the silhouettes' half-width) is a
+        flat face, which a body of that width cannot show: at least 0.3 for the box.
+        """
+        if self.status != "ok":
+            return 0.0
+        v = float(np.clip(np.log(max(self.circle, 1e-6) / max(self.rectangle, 1e-6)), -1.0, 1.0))
+        if self.radius > flat * reference_radius:
+            v = max(v, 0.3)
+        return v
+
+
+def _robust_circle(xy: np.ndarray, iters: int = 4) -> tuple[np.ndarray, float, np.ndarray]:
+    w = np.ones(len(xy))
+    c, r = xy.mean(axis=0), 0.0
+    for _ in range(iters):
+        A = np.column_stack([2 * xy, np.ones(len(xy))]) * w[:, None]
+        b = (xy**2).sum(axis=1) * w
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+        c = sol[:2]
+        r = float(np.sqrt(max(sol[2] + c @ c, 1e-12)))
+        d = np.abs(np.linalg.norm(xy - c, axis=1) - r)
+        s = max(1.4826 * np.median(d), 1e-4)
+        w = 1.0 / np.maximum(1.0, d / (2 * s))  # Huber-like: far points pull less
+    return c, r, np.abs(np.linalg.norm(xy - c, axis=1) - r)
+
+
+def section_test(points: np.ndarray, around: Primitive, *, max_points: int = 500, n_yaw: int = 30,
+                 reach: float = 1.6, min_points: int = 60, f_scale: float = 0.003,
+                 heights: tuple[float, float] = (0.1, 0.8)) -> SectionTest:
+    """Is the container a box or a body of revolution? The points' cross-section tells.
+
+    The points are taken into the frame of ``around`` (a silhouette fit: its axis and base) and
+    two surfaces parallel to (or, for the round one, tapering about) that axis are fitted by
+    robust least squares, each free to tilt its axis a little and to move across it: a body of
+    revolution's visible surface is a frustum's (distance from the axis linear in height, the
+    normals turning about the axis), a box's visible faces (one or two, at a right angle) are
+    the sides of a rectangle (its yaw scanned first, its sides started at robust extremes of the
+    points). The two are compared by the median distance of the points to them. Points beyond
+    ``reach`` x ``around``'s widest radius from the axis, or off its height, are not the
+    container (the forearm, the person behind) and are left out, and so are those near the
+    base and the rim (``heights``, fractions of ``around``'s height): through a cup's mouth the
+    depth sees the far wall's inside, and the table or the foot meets the base.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        World m (opaque containers only: depth through glass is the background).
+    around : Primitive
+        Axis, base, height and widest radius (a silhouette frustum fit).
+    f_scale : float
+        Soft-L1 scale of both fits, m (the depth noise).
+    """
+    from scipy.optimize import least_squares
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    local = around.to_local(pts)
+    h = around.height
+    r_ref = 0.5 * max(around.width_top, around.width_bottom)
+    rho = np.hypot(local[:, 0], local[:, 1])
+    keep = (local[:, 2] > heights[0] * h) & (local[:, 2] < heights[1] * h) & (rho < reach * r_ref)
+    local = local[keep]
+    if len(local) < min_points:
+        return SectionTest("failed", f"{len(local)} points near the fitted shape, need {min_points}",
+                           n_points=len(local))
+    if len(local) > max_points:
+        local = local[np.random.default_rng(0).choice(len(local), max_points, replace=False)]
+    x, y, z = local[:, 0], local[:, 1], local[:, 2] - 0.5 * h
+
+    def tilted(p):
+        # A small tilt of the axis: x, y move with the height (first order).
+        return x - p[0] * z, y - p[1] * z
+
+    c0, r0, _ = _robust_circle(local[:, :2])
+
+    def round_res(p):
+        u, v = tilted(p)
+        return np.hypot(u - p[2], v - p[3]) - (p[4] + p[5] * z)
+
+    sol = least_squares(round_res, [0.0, 0.0, c0[0], c0[1], r0, 0.0], loss="soft_l1", f_scale=f_scale,
+                        max_nfev=30, x_scale="jac")
+    d_round = np.abs(round_res(sol.x))
+    radius = float(sol.x[4])
+
+    def sides(u, v, yaw):
+        c, s = np.cos(yaw), np.sin(yaw)
+        return u * c + v * s, -u * s + v * c
+
+    best, best_yaw = np.inf, 0.0
+    for yaw in np.linspace(0, np.pi / 2, n_yaw, endpoint=False):
+        a, b = sides(x, y, yaw)
+        a0, a1 = np.percentile(a, [3, 97])
+        b0, b1 = np.percentile(b, [3, 97])
+        m = float(np.median(np.minimum(np.minimum(np.abs(a - a0), np.abs(a - a1)),
+                                       np.minimum(np.abs(b - b0), np.abs(b - b1)))))
+        if m < best:
+            best, best_yaw = m, float(yaw)
+    a, b = sides(x, y, best_yaw)
+
+    def box_res(p):
+        u, v = tilted(p)
+        a, b = sides(u, v, p[2])
+        return np.minimum(np.minimum(np.abs(a - p[3]), np.abs(a - p[4])),
+                          np.minimum(np.abs(b - p[5]), np.abs(b - p[6])))
+
+    p0 = [0.0, 0.0, best_yaw, *np.percentile(a, [3, 97]), *np.percentile(b, [3, 97])]
+    sol_b = least_squares(box_res, p0, loss="soft_l1", f_scale=f_scale, max_nfev=40, x_scale="jac")
+    d_box = box_res(sol_b.x)
+    return SectionTest("ok", circle=float(np.median(d_round)), rectangle=float(np.median(d_box)),
+                       radius=radius, yaw=float(sol_b.x[2] % (np.pi / 2)), n_points=len(local))

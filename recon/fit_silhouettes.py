@@ -46,6 +46,7 @@ __all__ = [
     "refine_extents",
     "silhouette_iou",
     "initial_guess",
+    "box_yaw",
 ]
 
 Kind = Literal["cylinder", "frustum", "box", "revolution"]
@@ -237,8 +238,10 @@ class _Model:
             return Cylinder(np.exp(p[6]), np.exp(p[5]), pose=pose)
         return Frustum(np.exp(p[6]), np.exp(p[7]), np.exp(p[5]), pose=pose)
 
-    def vector(self, prim: Primitive, yaw: float = 0.0) -> np.ndarray:
+    def vector(self, prim: Primitive, yaw: float | None = None) -> np.ndarray:
         base = prim.base_center
+        if yaw is None:
+            yaw = box_yaw(prim) if isinstance(prim, Box) else 0.0
         ax = float(prim.axis @ self.e1 / max(prim.axis @ self.up, 1e-6))
         ay = float(prim.axis @ self.e2 / max(prim.axis @ self.up, 1e-6))
         if self.kind == "box":
@@ -250,6 +253,14 @@ class _Model:
         if self.kind == "cylinder":
             return np.array([*base, ax, ay, np.log(prim.height), np.log((rb + rt) / 2)])
         return np.array([*base, ax, ay, np.log(prim.height), np.log(rb), np.log(rt)])
+
+
+def box_yaw(box: Primitive) -> float:
+    """A box's rotation about its axis, radians, in the frame ``pose_from_axis(base, axis)`` gives
+    that axis (the ``yaw`` that rebuilds its pose)."""
+    T0 = pose_from_axis(box.base_center, box.axis)
+    x = np.asarray(box.pose)[:3, 0]
+    return float(np.arctan2(x @ T0[:3, 1], x @ T0[:3, 0]))
 
 
 def _residuals(prim: Primitive, cameras, fields, n_outline: int, segments: int) -> np.ndarray:
@@ -361,6 +372,7 @@ def fit_silhouettes(
     max_points: int = 200,
     loss: Literal["soft_l1", "cauchy", "arctan", "huber", "linear"] = "soft_l1",
     box_starts: int = 2,
+    box_yaws: Sequence[float] | None = None,
 ) -> SilhouetteFit:
     """Fit a primitive's pose and dimensions to the masks of two or more views.
 
@@ -395,7 +407,13 @@ def fit_silhouettes(
     max_points : int
         Points used (a fixed random subset beyond it).
     box_starts : int
-        A box is started at six yaws and the ``box_starts`` lowest-cost starts are refined.
+        A box is started at six yaws (or at ``box_yaws``) and the ``box_starts`` lowest-cost
+        starts are refined; a box ``init`` (a previous frame's fit) is refined from its own pose
+        alone.
+    box_yaws : sequence of float, optional
+        The yaws (radians, about the axis of ``init``) to start a box at instead of six spread
+        over a half turn: the orientation the depth points show
+        (:func:`recon.fit_points.section_test`), and a quarter turn from it.
     loss : {"soft_l1", "cauchy", "arctan", "huber", "linear"}
         ``scipy.optimize.least_squares``' robust loss (``cauchy`` and ``arctan`` let a mask's
         large excess, a forearm, pull less than ``soft_l1``'s linear tail).
@@ -454,12 +472,13 @@ def fit_silhouettes(
         return np.append(r, 10.0 * thin)
 
     starts = [model.vector(init)]
-    if base_kind == "box":
+    if base_kind == "box" and not isinstance(init, Box):
         # Square starts at six yaws (a box's yaw is its only ambiguity beyond a quarter turn);
         # rank them by their starting cost and refine the best ``box_starts``.
         w0 = max(init.width_top, init.width_bottom)
         sq = Box(w0, 0.7 * w0, init.height, pose=np.array(init.pose))
-        starts = [model.vector(sq, yaw) for yaw in np.linspace(0, np.pi, 6, endpoint=False)]
+        yaws = np.linspace(0, np.pi, 6, endpoint=False) if box_yaws is None else box_yaws
+        starts = [model.vector(sq, float(yaw)) for yaw in yaws]
         costs = [np.sum(np.minimum(np.abs(fun(s)), 50.0)) for s in starts]
         starts = [starts[i] for i in np.argsort(costs)[: max(1, box_starts)]]
     best = None
@@ -568,21 +587,40 @@ def revolution_profile(
     bounds = []
     if fields is None:
         fields = [MaskField.from_mask(m) for m in masks]
-    for cam, f in zip(cameras, fields):
-        pts = centers[:, None, None, :] + radii[None, :, None, None] * ring[None, None]  # (H,R,A,3)
+    rows = np.arange(len(s))
+
+    def worst_at(cam, f, r):  # (H, k) radii per height -> (H, k) largest distance on the circle
+        pts = centers[:, None, None, :] + r[:, :, None, None] * ring[None, None]  # (H, k, A, 3)
         uv = _project(cam, pts).reshape(-1, 2)
-        d = f.lookup(np.nan_to_num(uv, nan=-1e6)).reshape(len(s), len(radii), len(angles))
-        worst = d.max(axis=2)  # (H, R): > 0 where some point of the circle leaves the mask
+        return f.lookup(np.nan_to_num(uv, nan=-1e6)).reshape(r.shape[0], r.shape[1], len(angles)).max(axis=2)
+
+    # Coarse to fine: every ``refine``-th radius first, then the radii between the largest
+    # fitting coarse one and the coarse one above it (a quarter of the projections of the full
+    # scan, the same result where the fit is monotonic in the radius, as a slice's circle is).
+    refine = 4
+    coarse = np.arange(0, n_radii, refine)
+    if coarse[-1] != n_radii - 1:
+        coarse = np.append(coarse, n_radii - 1)
+    for cam, f in zip(cameras, fields):
+        wc = worst_at(cam, f, np.broadcast_to(radii[coarse], (len(s), len(coarse))))
+        inside_c = wc <= 0
+        ok = inside_c.any(axis=1)
+        jc = np.argmax(inside_c, axis=1)
+        top = coarse[np.maximum(jc - 1, 0)]  # the coarse radius above the first fitting one
+        idx = np.minimum(top[:, None] + np.arange(refine + 1)[None], n_radii - 1)  # (H, refine + 1)
+        worst = worst_at(cam, f, radii[idx])
         inside = worst <= 0
-        first = np.argmax(inside, axis=1)
-        ok = inside.any(axis=1)
+        k = np.argmax(inside, axis=1)
+        ok &= inside.any(axis=1)
+        first = idx[rows, k]
         # Sub-pixel: interpolate the zero crossing of the worst distance between the first
         # fitting radius and the next larger one.
-        r_hi = radii[np.maximum(first - 1, 0)]
+        k_hi = np.maximum(k - 1, 0)
+        r_hi = radii[idx[rows, k_hi]]
         r_lo = radii[first]
-        d_hi = worst[np.arange(len(s)), np.maximum(first - 1, 0)]
-        d_lo = worst[np.arange(len(s)), first]
-        frac = np.where((first > 0) & (d_hi > d_lo), -d_lo / np.maximum(d_hi - d_lo, 1e-12), 0.0)
+        d_hi = worst[rows, k_hi]
+        d_lo = worst[rows, k]
+        frac = np.where((k > 0) & (d_hi > d_lo), -d_lo / np.maximum(d_hi - d_lo, 1e-12), 0.0)
         bound = r_lo + np.clip(frac, 0, 1) * (r_hi - r_lo)
         bounds.append(np.where(ok, bound, np.nan))
     b = np.array(bounds)  # (m, H)

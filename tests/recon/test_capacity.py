@@ -27,7 +27,9 @@ def _observation(prim, *, frames=1, points=False, **kw):
         masks = {f"c{i + 1}": moved.silhouette(c, segments=128) for i, c in enumerate(cams)}
         pts = nrm = None
         if points:
-            pts, nrm = _visible_surface_points(moved, cams)
+            # As dense as a depth camera's (one point per mask pixel): opaque by the data's test.
+            area = sum(int(m.sum()) for m in masks.values())
+            pts, nrm = _visible_surface_points(moved, cams, n=3 * area if points == "dense" else 4000)
         out.append(FrameObservation({f"c{i + 1}": c for i, c in enumerate(cams)}, masks, pts, nrm))
     return CapacityObservation(tuple(out), **kw)
 
@@ -197,3 +199,70 @@ def test_shared_fits_give_the_same_answer_as_separate_calls():
     for name in together:
         alone = estimate_capacity(obs, estimators=[name])[name]
         assert alone.capacity == pytest.approx(together[name].capacity, rel=1e-9), name
+
+
+def test_opaque_points_choose_the_family_and_say_so():
+    # With depth on the whole visible surface, the points decide box or round (their cross-
+    # section), and only that family is fitted further.
+    for prim, family in ((CUP, "round"), (BOX, "box")):
+        res = estimate_capacity(_observation(prim, frames=2, points="dense"))["auto"]
+        assert res.status == "ok", res.reason
+        assert f"family {family} from the depth points" in res.reason, res.reason
+        assert isinstance(res.primitive, Box) == (family == "box")
+
+
+def test_points_that_contradict_the_silhouettes_win_for_an_opaque_container():
+    # The masks of a cup drawn as a box's (a segmentation that squared it off) with the cup's
+    # own depth: the points say round, and auto follows them.
+    import recon.capacity as C
+
+    cams = _rig()
+    area = sum(int(CUP.silhouette(c).sum()) for c in cams)
+    pts, nrm = _visible_surface_points(CUP, cams, n=3 * area)
+    square = Box(0.085, 0.085, 0.12, pose=np.array(CUP.pose))
+    masks = {f"c{i + 1}": square.silhouette(c) for i, c in enumerate(cams)}
+    obs = CapacityObservation.single({f"c{i + 1}": c for i, c in enumerate(cams)}, masks, points=pts, normals=nrm)
+    res = estimate_capacity(obs)["auto"]
+    assert res.status == "ok" and not isinstance(res.primitive, Box), res.reason
+    assert "family round from the depth points" in res.reason
+    # Without the points the same masks are a box.
+    res = estimate_capacity(CapacityObservation.single(obs.frames[0].cameras, masks))["auto"]
+    assert isinstance(res.primitive, Box), res.reason
+    assert C.FAMILY_DEPTH > 0.5
+
+
+def test_later_frames_start_from_the_previous_fit(monkeypatch):
+    # With WARM_START set, frames 2 and 3 start warm (the previous frame's frustum and box) with
+    # fewer evaluations, and give the same capacity as fits started from LoDE.
+    import scipy.optimize
+
+    import recon.capacity as C
+
+    calls = []
+    real = scipy.optimize.least_squares
+
+    def counting(fun, x0, **kw):
+        sol = real(fun, x0, **kw)
+        calls.append(sol.nfev + sol.njev * len(x0))
+        return sol
+
+    monkeypatch.setattr(scipy.optimize, "least_squares", counting)
+    obs = _observation(BOX, frames=3)
+    monkeypatch.setattr(C, "WARM_START", (0.6, 0.5))  # off by default
+    warm = estimate_capacity(obs)["auto"]
+    n_warm, calls[:] = sum(calls), []
+    monkeypatch.setattr(C, "WARM_START", None)
+    cold = estimate_capacity(obs)["auto"]
+    n_cold = sum(calls)
+    assert warm.status == cold.status == "ok"
+    assert warm.capacity == pytest.approx(cold.capacity, rel=0.04)
+    assert n_warm < 0.8 * n_cold, (n_warm, n_cold)
+
+
+def test_a_container_too_big_to_hold_is_reported_not_estimated():
+    # Masks that agree on something of 18 L (the person behind, a bin): no hand-held container.
+    big = Frustum(0.12, 0.12, 0.4, pose=pose_from_axis(np.array([0.0, 0.0, -0.08]), [0, 0, 1.0]))
+    res = estimate_capacity(_observation(big), estimators=["frustum_silhouettes", "auto"])
+    for name, r in res.items():
+        assert r.status == "failed" and r.capacity == -1.0, (name, r.capacity)
+        assert "implausible fit" in r.reason and "mL outside" in r.reason, r.reason

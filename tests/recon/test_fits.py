@@ -177,3 +177,101 @@ def test_reduced_mask_field_matches_the_full_one():
     assert small.scale > 1 and full.scale == 1
     uv = np.random.default_rng(0).uniform([400, 100], [880, 620], size=(2000, 2))
     assert np.abs(full.lookup(uv) - small.lookup(uv)).max() < 0.75 * small.scale
+
+
+def _section_case(prim, around, cams=None, noise=0.001):
+    from recon.fit_points import section_test
+
+    cams = _rig() if cams is None else cams
+    pts, _ = _visible_surface_points(prim, cams, noise=noise)
+    return section_test(pts, around)
+
+
+def test_section_test_tells_a_box_from_a_body_of_revolution():
+    # The depth of a box's visible faces lies on the sides of a rectangle, a cup's on a circle
+    # (here about an axis a few millimetres and degrees off, as a silhouette fit gives it).
+    from recon.fit_silhouettes import box_yaw
+
+    box = Box(0.12, 0.08, 0.18, pose=pose_from_axis(np.array([0.0, 0.01, 0.03]), [0, 0, 1.0], yaw=0.4))
+    near_box = Frustum(0.07, 0.065, 0.17, pose=pose_from_axis(np.array([0.004, 0.006, 0.035]), [0.03, 0.0, 1.0]))
+    sec = _section_case(box, near_box)
+    assert sec.status == "ok", sec.reason
+    assert sec.vote(0.07) > 0.3, (sec.circle, sec.rectangle)
+    # The rectangle's yaw is the box's (mod a quarter turn), in the frame of the guide's axis.
+    guide_yaw = box_yaw(Box(0.1, 0.1, 0.1, pose=pose_from_axis(near_box.base_center, near_box.axis, yaw=sec.yaw)))
+    d = (guide_yaw - 0.4 + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    assert abs(d) < np.radians(4), np.degrees(d)
+    cup = Frustum(0.03, 0.044, 0.12, pose=pose_from_axis(np.array([0.01, 0.0, 0.06]), [0.05, 0.0, 1.0]))
+    near_cup = Frustum(0.033, 0.046, 0.115, pose=pose_from_axis(np.array([0.013, 0.003, 0.062]), [0.0, 0.0, 1.0]))
+    sec = _section_case(cup, near_cup)
+    assert sec.status == "ok", sec.reason
+    assert sec.vote(0.046) < -0.3, (sec.circle, sec.rectangle)
+
+
+def test_section_test_calls_one_flat_face_a_box_and_needs_points():
+    from recon.fit_points import section_test
+
+    # A box seen square-on shows one face: flat, which a body of its width cannot show.
+    box = Box(0.1, 0.06, 0.15, pose=pose_from_axis(np.array([0.0, 0.0, 0.03]), [0, 0, 1.0]))
+    cam = _rig(3)[2:]  # the frontal view only
+    around = Frustum(0.05, 0.05, 0.15, pose=pose_from_axis(np.array([0.0, 0.0, 0.03]), [0, 0, 1.0]))
+    sec = _section_case(box, around, cams=cam)
+    assert sec.status == "ok" and sec.vote(0.05) >= 0.3, (sec.radius, sec.circle, sec.rectangle)
+    few = section_test(np.random.default_rng(0).normal(size=(10, 3)) * 0.01, around)
+    assert few.status == "failed" and "need" in few.reason and few.vote(0.05) == 0.0
+
+
+def test_box_yaw_rebuilds_the_pose():
+    from recon.fit_silhouettes import box_yaw
+
+    for yaw in (-1.2, 0.0, 0.4, 2.5):
+        b = Box(0.1, 0.05, 0.2, pose=pose_from_axis(np.array([0.1, 0.0, 0.0]), [0.1, -0.05, 1.0], yaw=yaw))
+        again = pose_from_axis(b.base_center, b.axis, yaw=box_yaw(b))
+        assert np.allclose(again, b.pose, atol=1e-9)
+
+
+def _full_scan_profile(cameras, fields, around, n_heights=48, n_radii=64, n_angles=36):
+    """Per-height inscribed radius by scanning every radius (the profile's plain reference)."""
+    from recon.primitives import project_points
+
+    axis, base, h = around.axis, around.base_center, around.height
+    s = (np.arange(n_heights) + 0.5) / n_heights * h
+    radii = np.linspace(0.8 * max(around.width_top, around.width_bottom), 0.001, n_radii)
+    ang = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+    T = pose_from_axis(base, axis)
+    ring = np.cos(ang)[:, None] * T[:3, 0] + np.sin(ang)[:, None] * T[:3, 1]
+    out = np.full((len(cameras), n_heights), np.nan)
+    for v, (cam, f) in enumerate(zip(cameras, fields)):
+        for i, si in enumerate(s):
+            for j, r in enumerate(radii):
+                uv = project_points(cam, base + si * axis + r * ring)
+                worst = f.lookup(np.nan_to_num(uv, nan=-1e6)).max()
+                if worst <= 0:
+                    if j == 0:
+                        out[v, i] = r
+                    else:
+                        prev = f.lookup(np.nan_to_num(project_points(cam, base + si * axis + radii[j - 1] * ring),
+                                                      nan=-1e6)).max()
+                        frac = -worst / (prev - worst) if prev > worst else 0.0
+                        out[v, i] = r + np.clip(frac, 0, 1) * (radii[j - 1] - r)
+                    break
+    return out
+
+
+def test_coarse_to_fine_profile_matches_the_full_scan():
+    # revolution_profile scans every 4th radius, then the ones between: the same bounds as
+    # scanning them all, on a body whose slices fit monotonically (a stemmed glass here).
+    from recon.fit_silhouettes import MaskField, revolution_profile
+
+    glass = Revolution(np.array([0.0, 0.01, 0.012, 0.07, 0.075, 0.12, 0.16]),
+                       np.array([0.035, 0.035, 0.005, 0.005, 0.03, 0.042, 0.04]), stem_height=0.075,
+                       pose=pose_from_axis(np.array([0.0, 0.0, 0.03]), [0, 0, 1.0]))
+    cams = _rig()
+    masks = [glass.silhouette(c, segments=128) for c in cams]
+    fields = [MaskField.from_mask(m) for m in masks]
+    around = Frustum(0.03, 0.042, 0.16, pose=np.array(glass.pose))
+    prof = revolution_profile(cams, masks, around, fields=fields, notch=0.0)  # no notch dropping
+    ref = _full_scan_profile(cams, fields, around)
+    # notch=0 keeps every view: the profile is the views' mean bound per height.
+    expect = np.nanmean(ref, axis=0)
+    assert np.allclose(prof.radius[1:-1], expect, atol=1e-6)
