@@ -18,7 +18,13 @@ cluster, with the time projected for CCM.
         --calib's, seed --seed + 1) unless it exists (or --root names a set), runs the pipeline
         serially and with --workers, checks the CSVs agree, prints both stage tables, scores
         the serial CSV, measures the mass methods on it, and projects the time of CCM's 1,140
-        recordings.
+        recordings (at the wall rate measured, and from the CPU seconds of the parent and the
+        workers on 2 idle cores).
+
+    python bench/bench_pipeline.py frames SET [SET ...] [--frames 0 0,1 0,1,2 spread3] [--cache DIR]
+        `auto`'s capacity score with depth masks for each choice of frames (indices, or spreadM:
+        M frames spread evenly over the recording), and its CPU seconds per recording: every
+        frame's observation once (kept in --cache), each choice's estimate on its frames.
 
 Times are this machine's (2 cores, shared with other jobs: the load average is printed with
 each table); the CPU seconds are the process's own and do not grow with the load.
@@ -204,7 +210,12 @@ def take_times() -> dict:
     out = {k: list(v) for k, v in _TIMES.items()}
     _TIMES.clear()
     cur, peak = _rss_mb()
-    return {"times": out, "pid": os.getpid(), "rss_mb": cur, "peak_rss_mb": peak}
+    return {"times": out, "pid": os.getpid(), "rss_mb": cur, "peak_rss_mb": peak, "cpu_s": time.process_time()}
+
+
+def process_cpu() -> float:
+    """This process's CPU seconds so far (all its threads)."""
+    return time.process_time()
 
 
 def _stage_table(times: dict[str, list[float]], n: int, *, title: str, wall: float | None = None,
@@ -258,8 +269,6 @@ def timed_run(root: Path, out: Path, *, workers: int, config=None, n: int | None
     cluster's start and close are part of the wall time, as in ``fillmass estimate``). With
     ``warm``, each process first handles one recording untimed and the cluster is started
     before the clock: the per-recording cost of a long run, without its start-up."""
-    import logging
-
     from fusion.ccm import list_recordings
     from fusion.pipeline import PipelineConfig, run_pipeline
 
@@ -276,27 +285,39 @@ def timed_run(root: Path, out: Path, *, workers: int, config=None, n: int | None
     procs = []
     if workers >= 1:
         import bench_pipeline as me  # by reference, so that the workers import this module
-        from distributed import Client, LocalCluster
+        from distributed import Client
+
+        from fusion.pipeline import local_cluster
 
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        with local_cluster(workers) as cluster, Client(cluster) as client:  # as `fillmass estimate` makes it
             client.run(me.install_timers)
             if warm:
                 startup = max(client.run(me.warm_up, str(root), first, config).values())
                 t0 = time.perf_counter()
+            cpu0, load0 = client.run(me.process_cpu), os.getloadavg()[0]
+            p0 = time.process_time()
             rep = run_pipeline(root, out, config, scheduler=cluster.scheduler_address, cache=cache, progress=False,
                                log=lambda s: None)
             wall = time.perf_counter() - t0
-            procs = list(client.run(me.take_times).values())
+            p1 = time.process_time()
+            done = client.run(me.take_times)
+            procs = list(done.values())
+            # (a worker restarted meanwhile has another address: all its CPU counts)
+            workers_cpu = sum(d["cpu_s"] - cpu0.get(a, 0.0) for a, d in done.items())
     else:
+        load0 = os.getloadavg()[0]
+        p0 = time.process_time()
         t0 = time.perf_counter()
         rep = run_pipeline(root, out, config, cache=cache, progress=False, log=lambda s: None)
         wall = time.perf_counter() - t0
+        p1 = time.process_time()
+        workers_cpu = 0.0
     parent = take_times()
     times = _merge_times([parent["times"], *(p["times"] for p in procs)])
     return {"report": rep, "wall": wall, "times": times, "parent": parent, "workers": procs, "out": out,
-            "n": len(rep.computed) + len(rep.bad), "startup": startup}
+            "n": len(rep.computed) + len(rep.bad), "startup": startup, "cpu_parent": p1 - p0,
+            "cpu_workers": workers_cpu, "load": (load0, os.getloadavg()[0])}
 
 
 def _subset(root: Path, dest: Path, n: int) -> Path:
@@ -339,6 +360,91 @@ def bench_stages(root: Path, n: int | None, workers: int, out: Path) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# How many frames
+
+
+def _frame_sets(spec: str, n: int) -> tuple[int, ...]:
+    """``"0,1,2"``: those indices; ``"spread3"``: 3 frames spread evenly over the ``n`` of the
+    recording (first, ..., last); ``"inner3"``: 3 frames spread evenly inside it (at 1/4, 1/2
+    and 3/4 of it: neither the start, where a container may still stand on the table, nor the
+    end, where a hand or gripper covers it), as ``fillmass estimate --frame-spread 3`` picks."""
+    if spec.startswith("spread"):
+        m = int(spec[6:])
+        return tuple(dict.fromkeys(int(round(x)) for x in np.linspace(0, n - 1, m)))
+    if spec.startswith("inner"):
+        m = int(spec[5:])
+        return tuple(dict.fromkeys(int(k) for k in np.floor(np.arange(1, m + 1) * n / (m + 1))))
+    return tuple(int(k) for k in spec.split(","))
+
+
+def bench_frames(roots: list[Path], specs: list[str], cache: Path) -> int:
+    """``auto``'s capacity score (depth masks, as ``fillmass estimate``) with several frame
+    choices, and what each costs: every frame's observation (decoding, clouds, table plane,
+    masks, container points: ``capacity_observation`` of that frame alone, CPU s) is computed
+    once and kept in ``cache`` (plain npz, as ``bench_capacity.py --cache``); a choice's
+    observation is its frames' together, in order, which is what ``capacity_observation`` of
+    those frames gives (it handles each frame alone). Ground truth and scoring as
+    ``bench_capacity.py`` (the cavity, ``exp(-|e|/gt)``, a failure scores 0)."""
+    import json
+
+    import bench_capacity as bc
+    from fusion.ccm import open_recording
+    from fusion.pipeline import _ThreadLimits, capacity_observation
+    from recon.capacity import CapacityObservation, estimate_capacity
+
+    rows: dict[str, dict[str, list]] = {}
+    with _ThreadLimits(1):
+        for root in roots:
+            for rid in bc._ids(root):
+                scene = json.loads((root / "_gt" / rid / "scene.json").read_text())
+                gt, kind = scene["capacity_m3"], scene["container"]["kind"]
+                rec = open_recording(root, rid)
+                n = min(rec.frame_count(v, "rgb") for v in rec.views if "rgb" in rec.streams(v))
+                choice = {spec: _frame_sets(spec, n) for spec in specs}
+                per_frame = {}
+                for k in sorted({k for ks in choice.values() for k in ks}):
+                    path = cache / root.name / f"{rid}_f{k}.npz"
+                    side = path.with_suffix(".json")
+                    if path.is_file() and side.is_file():
+                        obs, cpu = bc.load_observation(path), json.loads(side.read_text())["cpu_s"]
+                    else:
+                        c0 = time.process_time()
+                        obs, _ = capacity_observation(rec, frames=(k,), masks="depth")
+                        cpu = time.process_time() - c0
+                        path.parent.mkdir(parents=True, exist_ok=True)
+                        bc.save_observation(obs, path)
+                        side.write_text(json.dumps({"cpu_s": cpu, "load": os.getloadavg()[0]}))
+                    per_frame[k] = (obs.frames, cpu)
+                rec.close()
+                for spec, ks in choice.items():
+                    obs = CapacityObservation(tuple(f for k in ks for f in per_frame[k][0]))
+                    c0 = time.process_time()
+                    res = estimate_capacity(obs, estimators=("auto",), box_capacity="cavity")["auto"]
+                    est_cpu = time.process_time() - c0
+                    score = float(np.exp(-abs(res.capacity - gt) / gt)) if res.status == "ok" else 0.0
+                    r = rows.setdefault(spec, {"score": [], "kind": [], "obs": [], "est": [], "n": []})
+                    r["score"].append(score)
+                    r["kind"].append(kind)
+                    r["obs"].append(sum(per_frame[k][1] for k in ks))
+                    r["est"].append(est_cpu)
+                    r["n"].append(len(ks))
+                print(f"{root.name} {rid} {kind:8s} " + " ".join(
+                    f"{spec}={rows[spec]['score'][-1]:.2f}" for spec in specs), flush=True)
+    kinds = sorted({k for r in rows.values() for k in r["kind"]})
+    print(f"\n`auto` with depth masks on {', '.join(str(r) for r in roots)} "
+          f"({len(next(iter(rows.values()))['score'])} recordings; load average {os.getloadavg()[0]:.1f})\n")
+    print("| frames | frames used | capacity score | " + " | ".join(kinds) +
+          " | observation CPU s / rec | auto CPU s / rec | total CPU s / rec |")
+    print("|---|---|---|" + "---|" * len(kinds) + "---|---|---|")
+    for spec, r in rows.items():
+        sc, kd = np.array(r["score"]), np.array(r["kind"])
+        per = " | ".join(f"{sc[kd == k].mean():.3f}" for k in kinds)
+        o, e = np.mean(r["obs"]), np.mean(r["est"])
+        print(f"| {spec} | {np.mean(r['n']):.1f} | {sc.mean():.3f} | {per} | {o:.2f} | {e:.2f} | {o + e:.2f} |")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # A batch
 
 
@@ -368,10 +474,7 @@ def bench_batch(out: Path, n: int, scale: float, calib: Path | None, workers: in
         print(_rss_lines(r) + "\n")
     a, b = (_rows_without_time(runs[k]["out"]) for k in runs)
     print(f"serial and --workers {workers} CSVs identical (but the execution time): {a == b}")
-    print(f"\n| run | wall s | s / recording | projected for {CCM_RECORDINGS} CCM recordings |\n|---|---|---|---|")
-    for label, r in runs.items():
-        per = r["wall"] / r["n"]
-        print(f"| {label} | {r['wall']:.1f} | {per:.2f} | {per * CCM_RECORDINGS / 60:.0f} min |")
+    print(_projection_table(runs))
     sub = runs["serial"]["out"]
     from fusion.cli import main as cli
 
@@ -395,9 +498,28 @@ def bench_batch(out: Path, n: int, scale: float, calib: Path | None, workers: in
     for why, c in sorted(reasons.items(), key=lambda x: -x[1])[:8]:
         print(f"not estimated {c}x: {why}")
     (out / "batch.json").write_text(json.dumps({k: {"wall": r["wall"], "n": r["n"], "times": r["times"],
-                                                    "parent": r["parent"], "workers": r["workers"]}
+                                                    "parent": r["parent"], "workers": r["workers"],
+                                                    "cpu_parent": r["cpu_parent"], "cpu_workers": r["cpu_workers"],
+                                                    "load": r["load"]}
                                                 for k, r in runs.items()}, indent=1))
     return 0
+
+
+def _projection_table(runs: dict[str, dict]) -> str:
+    """Wall and CPU per recording of each run, and CCM's time from each: at the wall rate
+    measured (this machine's load included) and from the CPU seconds on 2 otherwise idle cores
+    (a serial run uses one of them)."""
+    lines = [f"| run | wall s | wall s / rec | CPU s / rec (parent + workers) | load average (start, end) | "
+             f"{CCM_RECORDINGS} CCM recordings at this wall rate | on 2 idle cores, from the CPU s |",
+             "|---|---|---|---|---|---|---|"]
+    for label, r in runs.items():
+        n = r["n"]
+        cpu = (r["cpu_parent"] + r["cpu_workers"]) / n
+        cores = 1 if r["cpu_workers"] == 0 else 2
+        lines.append(f"| {label} | {r['wall']:.1f} | {r['wall'] / n:.2f} | {cpu:.2f} | "
+                     f"{r['load'][0]:.1f}, {r['load'][1]:.1f} | {r['wall'] / n * CCM_RECORDINGS / 60:.0f} min | "
+                     f"{cpu * CCM_RECORDINGS / cores / 60:.0f} min |")
+    return "\n".join(lines)
 
 
 def _rows_without_time(path: Path) -> list[list[str]]:
@@ -441,6 +563,11 @@ def main() -> int:
     s.add_argument("--n", type=int, default=None)
     s.add_argument("--workers", type=int, default=0)
     s.add_argument("--out", type=Path, default=Path("/tmp/fillmass_bench_stages"))
+    f = sub.add_parser("frames")
+    f.add_argument("roots", type=Path, nargs="+")
+    f.add_argument("--frames", nargs="+", default=["0", "0,1", "0,1,2", "spread3"],
+                   help="frame choices: indices (0,1,2) or spreadM (M frames spread over the recording)")
+    f.add_argument("--cache", type=Path, default=Path("/tmp/fillmass_bench_frames"))
     b = sub.add_parser("batch")
     b.add_argument("out", type=Path)
     b.add_argument("--root", type=Path, default=None, help="an existing set instead of synthesising OUT/set")
@@ -453,6 +580,8 @@ def main() -> int:
     args = ap.parse_args()
     if args.cmd == "mass":
         return bench_mass(args.oof, args.annotation)
+    if args.cmd == "frames":
+        return bench_frames(args.roots, args.frames, args.cache)
     if args.cmd == "stages":
         return bench_stages(args.root, args.n, args.workers, args.out)
     return bench_batch(args.out, args.n, args.scale, args.calib, args.workers, args.n_frames, args.seed, args.root)

@@ -193,6 +193,11 @@ def _open_video(path: Path, *, threads: int):
     return cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, max(1, int(threads))])
 
 
+_DECODE_AHEAD = 16
+"""A frame at most this many past the last one read is reached by decoding the frames between,
+farther ones (or earlier ones) by a seek."""
+
+
 @dataclass
 class FrameSource:
     """Lazy access to the frames of one stream of one view.
@@ -211,6 +216,19 @@ class FrameSource:
     path: Path
     _pngs: list[tuple[int, Path]] | None = field(default=None, init=False, repr=False)
     _count: int | None = field(default=None, init=False, repr=False)
+    # The video stays open between reads (until close()): frames read in increasing order are
+    # decoded on from the last one instead of each opening the file and seeking again.
+    _cap: object | None = field(default=None, init=False, repr=False, compare=False)
+    _next: int = field(default=0, init=False, repr=False, compare=False)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_cap": None, "_next": 0}  # an open capture does not pickle
+
+    def close(self) -> None:
+        """Release the open video, if any (a later read opens it again)."""
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
 
     @property
     def is_video(self) -> bool:
@@ -295,15 +313,22 @@ class FrameSource:
     def _read_video(self, index: int) -> np.ndarray:
         import cv2
 
-        cap = _open_video(self.path, threads=cv2.getNumThreads())
-        try:
-            if index:  # a seek: FFmpeg decodes from the key frame before it, not from the start
-                cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        if self._cap is None:
+            self._cap, self._next = _open_video(self.path, threads=cv2.getNumThreads()), 0
+        cap = self._cap
+        ahead = index - self._next
+        ok, img = True, None
+        if 0 <= ahead <= _DECODE_AHEAD:
+            for _ in range(ahead):  # nearer than a key frame is, probably: decode on
+                ok = ok and cap.grab()
+        else:  # a seek: FFmpeg decodes from the key frame before the frame, not from the start
+            cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        if ok:
             ok, img = cap.read()
-        finally:
-            cap.release()
         if not ok or img is None:
+            self.close()
             raise self._error(f"cannot decode frame {index} (truncated or corrupt video?)")
+        self._next = index + 1
         return img
 
     def _read_png(self, path: Path) -> np.ndarray:
@@ -388,6 +413,12 @@ class Recording:
 
     def frame_count(self, view: str, stream: str) -> int:
         return len(self.source(view, stream))
+
+    def close(self) -> None:
+        """Release the videos left open by :meth:`frame` (reading again reopens them)."""
+        for streams in self.sources.values():
+            for src in streams.values():
+                src.close()
 
     def audio(self) -> Audio:
         """The recording's sound.
@@ -487,13 +518,61 @@ def open_recording(root: str | Path, recording_id: str | int) -> Recording:
     layout = _detect_layout(root)
     if layout == "ccm2021":
         rid = f"{int(recording_id):06d}"
-        if rid not in _ids_2021(root):
+        if rid not in _ROOT_MEMO.ids(root) and rid not in _ROOT_MEMO.ids(root, fresh=True):
             raise RecordingError(rid, root, "no such recording")
-        return _open_2021(root, rid, _find_annotations(root))
+        table = _ROOT_MEMO.annotations(root)
+        if table is not None and str(int(rid)) in table:
+            table = {str(int(rid)): dict(table[str(int(rid))])}  # its own copy of the row
+        return _open_2021(root, rid, table)
     container, _, f = str(recording_id).partition("/")
     if not (root / container).is_dir() or not f:
         raise RecordingError(str(recording_id), root, "no such recording (ids are <container>/<f>)")
     return _open_2020(root / container, f, str(recording_id))
+
+
+class _RootMemo:
+    """A root's recording ids and annotation table, kept between :func:`open_recording` calls
+    of one process: a Dask worker opens one recording of a 1,140-recording root per task, and
+    listing its ~14,000 entries took 0.12 CPU s each time. The ids are kept while the folders'
+    modification times stay (an id not found is looked for afresh); the table while its file's
+    size and modification time stay."""
+
+    _DIRS = ("audio", *(f"view{i}/{d}" for i in range(1, 5) for d in ("rgb", "calib", "depth")))
+
+    def __init__(self):
+        self._ids: dict[str, tuple[tuple, set[str]]] = {}
+        self._tables: dict[str, tuple[tuple, dict | None]] = {}
+
+    def ids(self, root: Path, *, fresh: bool = False) -> set[str]:
+        stamp = []
+        for d in self._DIRS:
+            try:
+                stamp.append((d, (root / d).stat().st_mtime_ns))
+            except OSError:
+                stamp.append((d, None))
+        key, stamp = str(root.resolve()), tuple(stamp)
+        hit = self._ids.get(key)
+        if fresh or hit is None or hit[0] != stamp:
+            if len(self._ids) > 8:
+                self._ids.clear()
+            hit = self._ids[key] = (stamp, set(_ids_2021(root)))
+        return hit[1]
+
+    def annotations(self, root: Path) -> dict[str, dict] | None:
+        path = _annotation_file(root)
+        if path is None:
+            return None
+        st = path.stat()
+        stamp = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+        hit = self._tables.get(stamp[0])
+        if hit is None or hit[0] != stamp:
+            if len(self._tables) > 8:
+                self._tables.clear()
+            hit = self._tables[stamp[0]] = (stamp, read_annotations(path))
+        return hit[1]
+
+
+_ROOT_MEMO = _RootMemo()
 
 
 def _natural(p: Path):
@@ -685,17 +764,22 @@ def labels_from_name(name: str) -> dict[str, int] | None:
 # Annotations
 
 
-def _find_annotations(root: Path) -> dict[str, dict] | None:
+def _annotation_file(root: Path) -> Path | None:
     for folder in (root, root.parent):
         if not folder.is_dir():
             continue
         exact = folder / "annotation.csv"
         if exact.is_file():
-            return read_annotations(exact)
+            return exact
         found = sorted(folder.glob("*annotation*.csv"))
         if len(found) == 1:
-            return read_annotations(found[0])
+            return found[0]
     return None
+
+
+def _find_annotations(root: Path) -> dict[str, dict] | None:
+    path = _annotation_file(root)
+    return None if path is None else read_annotations(path)
 
 
 def read_annotations(path: str | Path, *, required: Iterable[str] = ()) -> dict[str, dict[str, float | int]]:

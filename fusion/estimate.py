@@ -31,6 +31,10 @@ class Estimate:
     """Container masks for the capacity."""
     frames: tuple[int, ...] = (0, 1, 2)
     """Frames the capacity is estimated on (each fitted alone, the median kept)."""
+    frame_spread: int = 0
+    """N > 0: instead of --frames, N frames spread evenly inside each recording (at 1/(N+1), ...,
+    N/(N+1) of it; a CCM recording's first frames are 33 ms apart, its container may still stand
+    on the table)."""
     mask_dir: Path | None = None
     """For --masks given: <mask-dir>/<id>/masks/<view>_rgb_visible_NNNN.png (a synthetic set's _gt)."""
     audio_model: Path | None = ASSETS / "audio_model"
@@ -61,7 +65,7 @@ class Estimate:
         from .pipeline import PipelineConfig, PipelineError, run_pipeline, write_report
 
         config = PipelineConfig(estimators=tuple(self.estimators), masks=self.masks, frames=tuple(self.frames),
-                                mask_dir=self.mask_dir,
+                                frame_spread=self.frame_spread, mask_dir=self.mask_dir,
                                 audio_model=self.audio_model, embedding_model=self.embedding_model,
                                 embeddings=self.embeddings, densities=self.densities, mass=self.mass,
                                 threads=self.threads)

@@ -40,8 +40,24 @@ FrameChoice = Literal["middle", "first", "last"]
 FIXED_VIEWS = ("c1", "c2", "c3")
 
 
-def view_frames(rec: Recording, k: int, *, views: Sequence[str] | None = None) -> tuple[dict[str, ViewFrame], dict[str, str]]:
+def view_frames(rec: Recording, k: int, *, views: Sequence[str] | None = None, ir1: bool = True,
+                posed_only: bool = False) -> tuple[dict[str, ViewFrame], dict[str, str]]:
     """The :class:`ViewFrame` of every view at frame ``k``, and the views that could not be read.
+
+    Parameters
+    ----------
+    rec : Recording
+    k : int
+        Frame index (clamped to each stream's last frame).
+    views : sequence of str, optional
+        Only these views (default: all).
+    ir1 : bool
+        Decode the ir1 frame too. It only lowers the confidence of cloud points on dark or
+        saturated IR (:func:`recon.clouds.view_cloud`); a caller that never reads the
+        confidence (the capacity) saves its decoding and its projection into the IR imager.
+    posed_only : bool
+        Skip the views without extrinsics (the worn view c4) before anything is decoded: only
+        posed views give world-frame clouds and masks.
 
     Returns
     -------
@@ -56,16 +72,19 @@ def view_frames(rec: Recording, k: int, *, views: Sequence[str] | None = None) -
         if v not in rec.rig.views:
             problems[v] = "no calibration"
             continue
+        view = rec.rig[v]
+        if posed_only and not view.has_extrinsics:
+            continue
         if "rgb" not in rec.streams(v):
             problems[v] = "no rgb stream"
             continue
-        view = rec.rig[v]
         try:
             n = rec.frame_count(v, "rgb")
             kk = min(k, n - 1)
             rgb = rec.frame(v, "rgb", kk)
             depth = rec.frame(v, "depth", min(kk, rec.frame_count(v, "depth") - 1)) if "depth" in rec.streams(v) else None
-            ir1 = rec.frame(v, "ir1", min(kk, rec.frame_count(v, "ir1") - 1)) if "ir1" in rec.streams(v) else None
+            ir = (rec.frame(v, "ir1", min(kk, rec.frame_count(v, "ir1") - 1))
+                  if ir1 and "ir1" in rec.streams(v) else None)
         except RecordingError as e:
             problems[v] = f"{e.reason} ({e.path})"
             continue
@@ -79,7 +98,7 @@ def view_frames(rec: Recording, k: int, *, views: Sequence[str] | None = None) -
             if cam is not None:
                 ir1_cam = view.camera("ir1")
         try:
-            fr = ViewFrame(v, cam, rgb, depth, ir1, ir1_cam, intrinsics=view.intrinsics["rgb"], rgb_to_ir1=rgb_to_ir1)
+            fr = ViewFrame(v, cam, rgb, depth, ir, ir1_cam, intrinsics=view.intrinsics["rgb"], rgb_to_ir1=rgb_to_ir1)
         except ValueError as e:
             problems[v] = str(e)
             continue
@@ -229,7 +248,8 @@ def fuse_frame(frames: Mapping[str, ViewFrame], *, config: FuseConfig = FuseConf
         # The fixed views' table plane fixes view 4's tilt and height (recon.registration's
         # "gravity" search).
         r = register_cloud(src.points, scene.points, source_colors=src.colors, target_colors=scene.colors,
-                           source_depth=f.depth, source_intrinsics=f.intrinsics, plane=plane)
+                           source_depth=f.depth, source_intrinsics=f.intrinsics, plane=plane,
+                           target_normals=scene.normals, target_view=scene.view, target_origins=scene.origins)
         reg_report[n] = r.to_dict()
         if r.trusted:
             c = view_cloud(f, config=ccfg, pose=r.pose)

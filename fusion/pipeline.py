@@ -50,10 +50,12 @@ __all__ = [
     "ResultCache",
     "process_recording",
     "recording_inputs",
+    "recording_frames",
     "cache_key",
     "code_state",
     "capacity_observation",
     "run_pipeline",
+    "local_cluster",
     "CACHE_FORMAT",
 ]
 
@@ -89,6 +91,11 @@ class PipelineConfig:
         scored 0.553 against 0.444 for frame 0 alone (capacity score, depth masks, dev sets
         of seeds 501 and 502), for about twice the time of a recording. Past a short
         recording's end the last frame is used once.
+    frame_spread : int
+        N > 0: instead of ``frames``, N frames spread evenly inside each recording (at 1/(N+1),
+        ..., N/(N+1) of its shortest rgb stream; :func:`recording_frames`). A CCM recording has
+        hundreds of frames: frames 0, 1, 2 are 33 ms apart and nearly alike, and at the start the
+        container may still stand on the table.
     mask_dir : Path or None
         For ``masks="given"``: ``<mask_dir>/<id>/masks/<view>_rgb_visible_NNNN.png`` (the layout
         of a synthetic set's ``_gt``).
@@ -112,6 +119,7 @@ class PipelineConfig:
     estimators: tuple[str, ...] = ("auto",)
     masks: Literal["depth", "given", "maskrcnn"] = "depth"
     frames: tuple[int, ...] = (0, 1, 2)
+    frame_spread: int = 0
     mask_dir: Path | None = None
     audio_model: Path | None = ASSETS / "audio_model"
     embedding_model: Path | None = None
@@ -280,21 +288,49 @@ def _embedding_path(config: PipelineConfig, root: Path, rid: str) -> Path | None
     return p if p.is_file() else None
 
 
+_CAPACITY_STREAMS = ("rgb", "depth")  # what capacity_observation decodes, of the posed views only
+
+
+def recording_frames(rec, config: PipelineConfig) -> tuple[int, ...]:
+    """The frame indices the capacity is estimated on: ``config.frames``, or with
+    ``config.frame_spread = N`` N frames spread evenly inside the recording (its views' shortest
+    rgb stream, as :func:`capacity_observation` clamps to)."""
+    if config.frame_spread <= 0:
+        return tuple(config.frames)
+    from .ccm import RecordingError
+
+    counts = []
+    for v in rec.views:
+        try:
+            counts += [rec.frame_count(v, "rgb")] if "rgb" in rec.streams(v) else []
+        except RecordingError:
+            pass
+    n = min(counts) if counts and min(counts) > 0 else 1
+    m = int(config.frame_spread)
+    return tuple(dict.fromkeys(int(k) for k in np.floor(np.arange(1, m + 1) * n / (m + 1))))
+
+
 def recording_inputs(rec, config: PipelineConfig, root: Path) -> list[Path]:
-    """The files the estimators read for one recording: audio, video files, the depth (or PNG
-    frame) files of the frame used, and the embedding file if one is used."""
+    """The files the estimators read for one recording: the audio, the rgb videos and the depth
+    (or PNG frame) files of the frames used, of the posed views (the capacity decodes nothing
+    else: ``view_frames(ir1=False, posed_only=True)``), and the embedding file if one is used."""
     files: list[Path] = []
+    frames = recording_frames(rec, config)
     if rec.audio_path is not None:
         files.append(rec.audio_path)
     for view, streams in rec.sources.items():
+        if view not in rec.rig.views or not rec.rig[view].has_extrinsics:
+            continue
         for stream, src in streams.items():
+            if stream not in _CAPACITY_STREAMS:
+                continue
             if src.is_video:
                 files.append(src.path)
             else:
                 pngs = src._png_list()
-                files += [pngs[min(k, len(pngs) - 1)][1] for k in config.frames if pngs and k >= 0]
+                files += [pngs[min(k, len(pngs) - 1)][1] for k in frames if pngs and k >= 0]
         if config.masks == "given":
-            files += [p for k in config.frames if (p := _given_mask(config.mask_dir, rec.id, view, k)) is not None]
+            files += [p for k in frames if (p := _given_mask(config.mask_dir, rec.id, view, k)) is not None]
     emb = _embedding_path(config, root, rec.id)
     if emb is not None:
         files.append(emb)
@@ -302,11 +338,14 @@ def recording_inputs(rec, config: PipelineConfig, root: Path) -> list[Path]:
 
 
 def _rig_text(rig) -> str:
-    """The calibration as read (what the pickles gave), canonically."""
+    """The calibration the capacity uses, as read (what the pickles gave), canonically: the rgb
+    imager of each posed view (the others' imagers and the worn view's are never used)."""
     parts = []
     for name in sorted(rig.names):
         v = rig[name]
-        for imager in sorted(v.intrinsics):
+        if not v.has_extrinsics:
+            continue
+        for imager in sorted(set(v.intrinsics) & {"rgb"}):
             i = v.intrinsics[imager]
             parts.append(f"{name}/{imager}: K={np.asarray(i.K).tolist()} size={i.width}x{i.height} "
                          f"dist={np.asarray(i.dist).tolist()}")
@@ -324,9 +363,26 @@ def cache_key(rec, config: PipelineConfig, root: Path, *, models: str) -> str:
     h.update(json.dumps(_config_json(config), sort_keys=True).encode())
     h.update(f"\0models={models}\0".encode())
     h.update(_rig_text(rec.rig).encode())
+    h.update(f"\0frame counts={_frame_counts(rec)}\0".encode())
     videos = [src.path for streams in rec.sources.values() for src in streams.values() if src.is_video]
     h.update(b"\0inputs=" + _digest_files(recording_inputs(rec, config, root), base=root, sampled=videos).encode())
     return h.hexdigest()
+
+
+def _frame_counts(rec) -> str:
+    """Each view's rgb frame count (from the headers read when it was opened): the capacity
+    clamps the frames asked to the shortest view's, the worn one's included, whose frames it
+    never decodes or hashes."""
+    from .ccm import RecordingError
+
+    out = []
+    for v in rec.views:
+        if "rgb" in rec.streams(v):
+            try:
+                out.append(f"{v}={rec.frame_count(v, 'rgb')}")
+            except RecordingError:
+                out.append(f"{v}=unreadable")
+    return ",".join(out)
 
 
 def _config_json(config: PipelineConfig) -> dict:
@@ -466,7 +522,8 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0, 1, 2), masks: str
     """A ``recon.capacity.CapacityObservation`` of some frames of a recording.
 
     Per frame: the views' :class:`recon.clouds.ViewFrame` (``fusion.fuse.view_frames``), their
-    clouds (world frame, posed views only), the table plane fitted to them (never assumed), the
+    clouds (world frame, posed views only; every 2nd pixel of a 1280x720 frame, the masks'
+    working grid), the table plane fitted to them (never assumed), the
     container masks (``recon.masks.segment_container``: ``given`` reads
     ``mask_dir/<id>/masks/<view>_rgb_visible_NNNN.png``) and the container points inside them.
 
@@ -482,7 +539,7 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0, 1, 2), masks: str
         When ``recon.capacity``, ``recon.masks``, ``recon.clouds`` or ``fusion.fuse`` is not there.
     """
     from recon.capacity import CapacityObservation, FrameObservation
-    from recon.clouds import PlaneNotFoundError, fit_table_plane, view_cloud
+    from recon.clouds import CloudConfig, PlaneNotFoundError, fit_table_plane, view_cloud
     from recon.masks import container_points, segment_container
 
     from .fuse import view_frames
@@ -505,13 +562,17 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0, 1, 2), masks: str
         notes.append(f"frames {list(frames)} asked, the recording has {last + 1}: using {list(kept)}")
         frames = kept
     for k in frames:
-        vfs, problems = view_frames(rec, k)
+        vfs, problems = view_frames(rec, k, ir1=False, posed_only=True)  # what the cache key hashes
         notes += [f"frame {k} {v}: {why}" for v, why in problems.items()]
         posed = {v: f for v, f in vfs.items() if f.camera is not None}
         if not posed:
             notes.append(f"frame {k}: no view with extrinsics")
             continue
-        clouds = {v: view_cloud(f) for v, f in posed.items() if f.depth is not None}
+        # The masks' region stages work on a grid ~640 px wide (recon.masks, work_width): clouds
+        # at the same stride hold every point they use, a quarter of a 1280x720 frame's.
+        stride = {v: max(1, f.shape[1] // 640) for v, f in posed.items()}
+        clouds = {v: view_cloud(f, config=CloudConfig(stride=stride[v])) for v, f in posed.items()
+                  if f.depth is not None}
         plane = None
         if clouds:
             pts = np.concatenate([c.points for c in clouds.values()])
@@ -547,7 +608,8 @@ def capacity_observation(rec, *, frames: tuple[int, ...] = (0, 1, 2), masks: str
         observed.append(FrameObservation(
             cameras={v: posed[v].camera for v in ok}, masks={v: r.mask for v, r in ok.items()},
             points=cp.points if has_pts else None, normals=cp.normals if has_pts else None,
-            table=(np.asarray(plane.normal, float), float(plane.offset)) if plane is not None else None))
+            table=(np.asarray(plane.normal, float), float(plane.offset)) if plane is not None else None,
+            point_stride=max((stride[v] for v in ok if v in clouds), default=1)))
     return CapacityObservation(tuple(observed)), notes
 
 
@@ -572,7 +634,7 @@ def _capacity(rec, config: PipelineConfig) -> tuple[dict[str, str], dict[str, di
     try:
         from recon.capacity import estimate_capacity
 
-        obs, notes = capacity_observation(rec, frames=tuple(config.frames), masks=config.masks,
+        obs, notes = capacity_observation(rec, frames=recording_frames(rec, config), masks=config.masks,
                                           mask_dir=config.mask_dir)
     except ImportError as e:
         return _failed(f"no capacity estimator available: {e}"), {}, None
@@ -710,6 +772,13 @@ def _process(root: Path, rid: str, config: PipelineConfig, t0: float) -> Recordi
         rec = open_recording(root, rid)
     except RecordingError as e:
         return RecordingResult(rid, _row(rid, None, {}, None), error=str(e), seconds=time.perf_counter() - t0)
+    try:
+        return _estimate(rec, root, config, t0)
+    finally:
+        rec.close()  # its open videos: a worker holds one recording's decoders at a time
+
+
+def _estimate(rec, root: Path, config: PipelineConfig, t0: float) -> RecordingResult:
     tasks: dict[str, dict[str, str]] = {}
     # An estimator that breaks on one recording must not stop the others: the failure is that
     # task's status, with the exception named.
@@ -764,10 +833,33 @@ def _execute_serial(jobs, root, config, on_done):
         on_done(rid, process_recording(root, rid, config))
 
 
-def _execute_dask(jobs, root, config, on_done, *, keys: dict[str, str], workers: int, scheduler: str | None):
+def local_cluster(workers: int):
+    """A ``distributed.LocalCluster`` of ``workers`` processes of one thread each, bound to
+    127.0.0.1, as ``fillmass estimate --workers`` runs recordings on.
+
+    distributed starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536`` (to hand freed memory
+    back to the system). With it set, glibc's malloc stops raising its mmap threshold, so each
+    temporary array above 128 KiB is mapped afresh and its pages faulted in and zeroed: the
+    same frame's clouds and masks took 1.4-1.5x the CPU in such a worker (view_cloud 0.51 s
+    instead of 0.35 s, the depth masks 1.6 s instead of 1.1 s; 1280x720). These workers run
+    without it: each holds one recording at a time, so its memory stays bounded anyway.
+    """
     import logging
 
-    from distributed import Client, KilledWorker, LocalCluster, as_completed
+    import dask
+    from distributed import LocalCluster
+
+    # a nanny of an earlier cluster in this process left it in os.environ, which workers inherit
+    if os.environ.get("MALLOC_TRIM_THRESHOLD_") == str(dask.config.get(
+            "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_", None)):
+        del os.environ["MALLOC_TRIM_THRESHOLD_"]
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address=None, scheduler_port=0, silence_logs=logging.ERROR)
+
+
+def _execute_dask(jobs, root, config, on_done, *, keys: dict[str, str], workers: int, scheduler: str | None):
+    from distributed import Client, KilledWorker, as_completed
 
     cluster = None
     if scheduler is not None:
@@ -776,8 +868,7 @@ def _execute_dask(jobs, root, config, on_done, *, keys: dict[str, str], workers:
         except (OSError, TimeoutError) as e:
             raise PipelineError(f"cannot reach the Dask scheduler {scheduler}: {e}") from e
     else:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, scheduler_port=0, silence_logs=logging.ERROR)
+        cluster = local_cluster(workers)
         client = Client(cluster)
     try:
         # the key names the inputs too: a shared scheduler must not hand one run another's result
@@ -837,6 +928,8 @@ def run_pipeline(root: str | Path, out: str | Path, config: PipelineConfig = Pip
         raise PipelineError("--workers must be >= 0")
     if not config.frames or any(k < 0 for k in config.frames):
         raise PipelineError(f"--frames must be indices >= 0, got {config.frames}")
+    if config.frame_spread < 0:
+        raise PipelineError(f"--frame-spread must be >= 0, got {config.frame_spread}")
     if config.masks == "given" and config.mask_dir is None:
         raise PipelineError("--masks given needs --mask-dir")
     try:

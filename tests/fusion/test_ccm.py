@@ -224,3 +224,54 @@ def test_grey_rgb_png_reads_as_three_equal_channels(real_root):
     assert rgb.shape == grey.shape + (3,)
     for c in range(3):
         np.testing.assert_array_equal(rgb[:, :, c], grey)
+
+
+def test_one_open_video_reads_frames_in_any_order_as_fresh_opens_do(shared_data, tmp_path):
+    """A stream keeps its video open between reads: frames asked in increasing order are decoded
+    on, earlier or far ones reached by a seek; each is the frame a fresh open and seek gives."""
+    import pickle
+
+    from calib import Rig
+    from fusion.ccm import FrameSource
+
+    rig = Rig({"c1": read_ccm_calibration(shared_data / "ccm_id12_0000/calib/c1_calib.pickle")})
+    rng = np.random.default_rng(3)
+    n = 60  # mp4v puts a key frame every 12 frames: reads cross several
+    rgb = [np.clip(rng.normal(30 + 3 * k, 25, (48, 64, 3)), 0, 255).astype(np.uint8) for k in range(n)]
+    write_recording(tmp_path, 1, rig=rig, frames={"c1": {"rgb": rgb}})
+    rec = open_recording(tmp_path, 1)
+    src = rec.source("c1", "rgb")
+    fresh = {}
+    for k in (0, 1, 2, 3, 20, 21, 59, 58, 10, 10, 26, 44, 45, 61 - 2):
+        fresh.setdefault(k, FrameSource(rec.id, "rgb", src.path).read(k))
+        np.testing.assert_array_equal(rec.frame("c1", "rgb", k), fresh[k], err_msg=f"frame {k}")
+        assert src._next == k + 1
+    assert not np.array_equal(fresh[20], fresh[21])  # the frames differ: a wrong one would show
+    assert pickle.loads(pickle.dumps(src))._cap is None  # the open capture stays behind
+    rec.close()
+    assert src._cap is None
+    np.testing.assert_array_equal(rec.frame("c1", "rgb", 3), fresh[3])  # reopened
+    with pytest.raises(IndexError):
+        src.read(n)
+
+
+def test_open_recording_sees_recordings_and_annotations_written_after_a_first_open(shared_data, tmp_path):
+    """open_recording keeps a root's ids and annotation table between calls (a worker opens one
+    recording per task); a recording or an annotation written meanwhile is still seen."""
+    from calib import Rig
+
+    rig = Rig({"c1": read_ccm_calibration(shared_data / "ccm_id12_0000/calib/c1_calib.pickle")})
+    rgb = [np.zeros((48, 64, 3), np.uint8)]
+    row = {c: -1 for c in ANNOTATION_COLUMNS}
+    write_recording(tmp_path, 1, rig=rig, frames={"c1": {"rgb": rgb}})
+    write_annotations(tmp_path / "annotation.csv", [row | {"id": 1, "container capacity": 100.0}])
+    assert open_recording(tmp_path, 1).annotation["container capacity"] == 100.0
+    with pytest.raises(RecordingError, match="no such recording"):
+        open_recording(tmp_path, 2)
+    write_recording(tmp_path, 2, rig=rig, frames={"c1": {"rgb": rgb}})
+    write_annotations(tmp_path / "annotation.csv", [row | {"id": 1, "container capacity": 100.0},
+                                                    row | {"id": 2, "container capacity": 250.5}])
+    rec = open_recording(tmp_path, 2)
+    assert rec.id == "000002" and rec.annotation["container capacity"] == 250.5
+    rec.annotation["container capacity"] = 0.0  # a caller's edit stays its own
+    assert open_recording(tmp_path, 2).annotation["container capacity"] == 250.5

@@ -383,3 +383,68 @@ def test_demo_runs_the_whole_pipeline_and_names_its_folder(tmp_path, capsys):
     assert "s8" in text and f"fillmass view" in text and str(out) in text
     assert read_submission(out / "submission.csv").keys() == {"0", "1", "2"}
     assert (out / "report.md").is_file() and (out / "scores.json").is_file()
+
+
+def test_the_capacity_decodes_and_keys_only_the_posed_views_rgb_and_depth(tiny_set, audio_model, clean_run,
+                                                                            tmp_path):
+    """ir1, ir2 and the worn view c4 (no extrinsics) are neither decoded nor hashed: broken or
+    missing, they change neither a recording's result nor its cache key; a posed view's rgb
+    does change the key."""
+    from fusion.ccm import open_recording
+    from fusion.pipeline import PipelineConfig, cache_key, model_digest, process_recording
+
+    rid = "000001"
+    root = tmp_path / "set"
+    shutil.copytree(tiny_set, root, ignore=shutil.ignore_patterns("_gt"))
+    config = PipelineConfig(audio_model=audio_model)
+    models = model_digest(audio_model) + "+" + model_digest(None)
+
+    def key(r):
+        return cache_key(open_recording(r, rid), config, r, models=models)
+
+    k0 = key(root)
+    broken = [*root.glob(f"view*/infrared*/{rid}.mp4"), root / f"view4/rgb/{rid}.mp4"]
+    assert len(broken) == 9
+    for p in broken[:-1]:
+        p.write_bytes(b"not a video")
+    shutil.rmtree(root / f"view4/depth/{rid}")
+    assert key(root) == k0
+    res = process_recording(root, rid, config)
+    ref = _report(clean_run)["recordings"][rid]
+    assert res.error is None and res.tasks["capacity"]["status"] == ref["tasks"]["capacity"]["status"] == "ok"
+
+    def timeless(d):
+        return {k: v for k, v in d.items() if k not in ("Execution time", "seconds")}
+
+    assert timeless(res.row) == timeless(ref["row"])
+    assert {k: timeless(v) for k, v in res.capacity.items()} == {k: timeless(v) for k, v in ref["capacity"].items()}
+    # c4's rgb frame count bounds the frames used, so its video is in the key by its header
+    c4_video = broken[-1].read_bytes()
+    broken[-1].write_bytes(b"not a video")
+    assert key(root) != k0
+    broken[-1].write_bytes(c4_video)
+    assert key(root) == k0
+    rgb = root / f"view1/rgb/{rid}.mp4"
+    rgb.write_bytes(rgb.read_bytes()[:-1] + b"\0")
+    assert key(root) != k0
+
+
+def test_frame_spread_picks_frames_inside_the_shortest_view():
+    from fusion.pipeline import PipelineConfig, recording_frames
+
+    class Rec:  # the part of a Recording that recording_frames reads
+        views = ("c1", "c2", "c4")
+        counts = {"c1": 300, "c2": 240, "c4": 241}
+
+        def streams(self, v):
+            return ("rgb", "depth")
+
+        def frame_count(self, v, stream):
+            return self.counts[v]
+
+    assert recording_frames(Rec(), PipelineConfig()) == (0, 1, 2)
+    assert recording_frames(Rec(), PipelineConfig(frames=(5,), frame_spread=3)) == (60, 120, 180)
+    assert recording_frames(Rec(), PipelineConfig(frame_spread=1)) == (120,)
+    Rec.counts = {"c1": 3, "c2": 3, "c4": 3}
+    assert recording_frames(Rec(), PipelineConfig(frame_spread=3)) == (0, 1, 2)  # a 3-frame set: all
+    assert recording_frames(Rec(), PipelineConfig(frame_spread=5)) == (0, 1, 2)
