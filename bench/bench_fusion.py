@@ -30,7 +30,6 @@ true mask's outline (red) for looking at failures.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -41,6 +40,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from synthetic_truth import container_truth, select_recordings  # noqa: E402 (bench/)
 
 
 def surface_distance(mesh, points: np.ndarray) -> np.ndarray:
@@ -142,7 +142,6 @@ def main() -> int:
     import cv2
     import trimesh
 
-    from fusion.ccm import list_recordings
     from fusion.fuse import view_frames
     from recon.clouds import CloudConfig, fit_table_plane, view_cloud
     from recon.masks import DepthSegmenterConfig, container_points, mask_iou, segment_container
@@ -166,16 +165,9 @@ def main() -> int:
         t = defaultdict(list)
         stage: dict[str, list] = defaultdict(list)
         reg = []
-        recs = list_recordings(root).recordings
-        if a.ids:
-            recs = [r for r in recs if r.id in a.ids]
-        elif a.limit:
-            recs = recs[: a.limit]
+        recs = select_recordings(root, ids=a.ids, limit=a.limit)
         for rec in recs:
-            gt_dir = root / "_gt" / rec.id
-            scene = json.loads((gt_dir / "scene.json").read_text())
-            transparent = bool(scene["container"]["transparent"])
-            kind = scene["container"]["kind"]
+            gt_dir, scene, kind, transparent = container_truth(root, rec.id)
             frames, _ = view_frames(rec, a.frame)
             posed = {n: f for n, f in frames.items() if f.camera is not None and f.depth is not None}
             t0 = time.perf_counter()

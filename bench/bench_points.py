@@ -33,7 +33,6 @@ Numbers are development numbers on the sets named; the load average is printed w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -45,6 +44,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from synthetic_truth import container_truth, select_recordings  # noqa: E402 (bench/)
 
 
 def _scene(mesh):
@@ -222,7 +222,6 @@ def main() -> int:
     import cv2
     import trimesh
 
-    from fusion.ccm import list_recordings
     from fusion.fuse import view_frames
     from recon.clouds import CloudConfig, fit_table_plane, view_cloud
     from recon.masks import container_points, segment_container
@@ -230,19 +229,12 @@ def main() -> int:
     print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.1f}, frame {a.frame}, stride {a.stride}, "
           f"voxel {a.voxel}; before {before or 'defaults'}; " + "; ".join(f"{n} {kw}" for n, kw in afters))
     for root in a.sets:
-        recs = list_recordings(root).recordings
-        if a.ids:
-            recs = [r for r in recs if r.id in a.ids]
-        elif a.limit:
-            recs = recs[: a.limit]
+        recs = select_recordings(root, ids=a.ids, limit=a.limit)
         res: dict[tuple, list] = defaultdict(list)  # (masks, config, group) -> [(median, p90)]
         dec: list[dict] = []
         times: dict[str, list] = defaultdict(list)
         for rec in recs:
-            gt_dir = root / "_gt" / rec.id
-            scene = json.loads((gt_dir / "scene.json").read_text())
-            transparent = bool(scene["container"]["transparent"])
-            kind = scene["container"]["kind"]
+            gt_dir, scene, kind, transparent = container_truth(root, rec.id)
             frames, _ = view_frames(rec, a.frame)
             posed = {n: f for n, f in frames.items() if f.camera is not None and f.depth is not None}
             clouds = {n: view_cloud(f, config=CloudConfig(stride=a.stride)) for n, f in posed.items()}

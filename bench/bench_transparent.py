@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -30,6 +29,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from synthetic_truth import container_truth, select_recordings  # noqa: E402 (bench/)
 
 
 def _med(v) -> float:
@@ -58,7 +58,6 @@ def main() -> int:
 
     import cv2
 
-    from fusion.ccm import list_recordings
     from fusion.fuse import view_frames
     from recon.clouds import CloudConfig, Plane, fit_table_plane, view_cloud
     from recon.masks import MaskResult, mask_iou
@@ -76,18 +75,11 @@ def main() -> int:
     for root in a.sets:
         res = defaultdict(lambda: {"before": [], "after": []})
         t_wall, t_cpu, t_seg = [], [], []
-        recs = list_recordings(root).recordings
-        if a.ids:
-            recs = [r for r in recs if r.id in a.ids]
-        elif a.limit:
-            recs = recs[: a.limit]
+        recs = select_recordings(root, ids=a.ids, limit=a.limit)
         for rec in recs:
-            gt_dir = root / "_gt" / rec.id
-            scene = json.loads((gt_dir / "scene.json").read_text())
-            tr = bool(scene["container"]["transparent"])
+            gt_dir, _, kind, tr = container_truth(root, rec.id)
             if (a.only == "transparent" and not tr) or (a.only == "opaque" and tr):
                 continue
-            kind = scene["container"]["kind"]
             frames, _ = view_frames(rec, a.frame)
             posed = {n: f for n, f in frames.items() if f.camera is not None and f.depth is not None}
             cache = a.cache / f"{root.name}_{rec.id}_{a.frame}.npz" if a.cache else None
