@@ -396,31 +396,38 @@ class ViewAlignment:
         return np.asarray(points, dtype=np.float64) + self.offsets[np.asarray(view, dtype=np.int64)]
 
 
-def _local_normals(points: np.ndarray, tree, radius: float, min_neighbors: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """PCA normals of each point's neighbourhood within ``radius`` (unoriented), and their validity."""
+def _local_planes(points: np.ndarray, tree, radius: float, min_neighbors: int = 6,
+                  weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane of each point's neighbourhood within ``radius`` in ``tree`` (its own points).
+
+    Returns ``(centroids, normals, ok)``: the (weighted) centroid and the unoriented PCA normal
+    of each neighbourhood, valid where it holds at least ``min_neighbors`` points.
+    """
     nb = tree.query_ball_point(points, radius, workers=1)
     cnt = np.fromiter((len(x) for x in nb), dtype=np.int64, count=len(nb))
     ok = cnt >= min_neighbors
+    c = np.zeros_like(points)
     nrm = np.zeros_like(points)
     if not ok.any():
-        return nrm, ok
+        return c, nrm, ok
     idx = np.concatenate([np.asarray(x, dtype=np.int64) for x, g in zip(nb, ok) if g])
     owner = np.repeat(np.flatnonzero(ok), cnt[ok])
     data = tree.data[idx]
-    c = np.zeros_like(points)
+    ww = np.ones(len(idx)) if weights is None else np.asarray(weights, dtype=np.float64)[idx]
+    wsum = np.bincount(owner, weights=ww, minlength=len(points))
+    wsum[wsum <= 0] = 1.0
     for j in range(3):
-        c[:, j] = np.bincount(owner, weights=data[:, j], minlength=len(points))
-    c[ok] /= cnt[ok, None]
+        c[:, j] = np.bincount(owner, weights=data[:, j] * ww, minlength=len(points)) / wsum
     d = data - c[owner]
     cov = np.zeros((len(points), 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            v = np.bincount(owner, weights=d[:, a] * d[:, b], minlength=len(points))
+            v = np.bincount(owner, weights=ww * d[:, a] * d[:, b], minlength=len(points))
             cov[:, a, b] = v
             cov[:, b, a] = v
-    w, vec = np.linalg.eigh(cov[ok])
+    _, vec = np.linalg.eigh(cov[ok])
     nrm[ok] = vec[:, :, 0]
-    return nrm, ok
+    return c, nrm, ok
 
 
 def align_views(
@@ -509,7 +516,7 @@ def align_views(
         q = p[v == i]
         own[i] = q if len(q) <= max_points else q[rng.choice(len(q), max_points, replace=False)]
     trees = {i: cKDTree(own[i]) for i in present}
-    normals = {i: _local_normals(own[i], trees[i], normal_radius) for i in present}
+    normals = {i: _local_planes(own[i], trees[i], normal_radius)[1:] for i in present}
 
     def residuals(tt):
         out = []
@@ -628,29 +635,11 @@ def project_to_surface(
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) < min_neighbors:
         return p.copy()
-    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
-    tree = cKDTree(p)
-    nb = tree.query_ball_point(p, radius, workers=1)
-    cnt = np.fromiter((len(x) for x in nb), dtype=np.int64, count=len(nb))
-    ok = cnt >= min_neighbors
+    c, nrm, ok = _local_planes(p, cKDTree(p), radius, min_neighbors, weights)
     out = p.copy()
     if not ok.any():
         return out
-    idx = np.concatenate([np.asarray(x, dtype=np.int64) for x, g in zip(nb, ok) if g])
-    owner = np.repeat(np.flatnonzero(ok), cnt[ok])
-    ww = w[idx]
-    wsum = np.bincount(owner, weights=ww, minlength=len(p))
-    wsum[wsum <= 0] = 1.0
-    c = np.column_stack([np.bincount(owner, weights=p[idx, j] * ww, minlength=len(p)) for j in range(3)]) / wsum[:, None]
-    d = p[idx] - c[owner]
-    cov = np.zeros((len(p), 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            val = np.bincount(owner, weights=ww * d[:, a] * d[:, b], minlength=len(p))
-            cov[:, a, b] = val
-            cov[:, b, a] = val
-    _, vec = np.linalg.eigh(cov[ok])
-    n = vec[:, :, 0]
+    n = nrm[ok]
     off = np.einsum("ij,ij->i", p[ok] - c[ok], n)
     lim = 3 * radius if max_move is None else max_move
     move = np.abs(off) <= lim
